@@ -1,0 +1,322 @@
+"""PASTA's shared core: the domains, the component-level tokenizer and the transformer.
+
+Only what a checkpoint needs to be rebuilt lives here (DESIGN.md); data loading, Brax, objectives and
+evaluation are written out in each script.
+
+Vocabulary layout for a tokenizer with `num_bins` value bins (1024 by default):
+
+    0 .. num_bins-1                value tokens (mu-law + uniform bins, Gato's scheme)
+    num_bins                       MASK
+    num_bins+1 .. num_bins+4       environment tokens: halfcheetah, hopper, walker2d, ant
+    num_bins+5                     PAD (right padding of short windows; never attended to)
+
+Sequence layout: a step is `s^0..s^{K-1}, a^0..a^{L-1}` and a window of `context_len` tokens is
+`[ENV, ..., s_t^0 .. s_t^{K-1}, PAD ...]`: the environment token, then the last `context_len - 1` tokens
+of the episode that end on the complete state s_t (truncated at the start), then padding if the episode
+so far is shorter. The component index of a token is its position within a step plus one (state
+components 1..K, action components K+1..K+L); the environment token and padding have index 0.
+"""
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ----------------------------------------------------------------------------------------------------
+# Domains: observation / action layout of the Brax 0.14 environments (read from brax/envs/*.py).
+
+
+@dataclass(frozen=True)
+class DomainSpec:
+    name: str
+    index: int  # position among the environment tokens
+    brax_env: str  # name for brax.envs.create
+    obs_names: tuple
+    act_names: tuple
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.obs_names)
+
+    @property
+    def act_dim(self) -> int:
+        return len(self.act_names)
+
+    @property
+    def step_len(self) -> int:
+        return self.obs_dim + self.act_dim
+
+
+_HOPPER_JOINTS = ("thigh", "leg", "foot")
+_WALKER_JOINTS = ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left")
+_CHEETAH_JOINTS = ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot")
+_ANT_JOINTS = tuple(f"{j}_{leg}" for leg in ("front_left", "front_right", "back_left", "back_right") for j in ("hip", "ankle"))
+
+
+def _planar(joints):  # hopper, walker2d, halfcheetah: q[1:] then qd (x position excluded)
+    pos = ("rootz_pos", "rooty_angle") + tuple(f"{j}_angle" for j in joints)
+    vel = ("rootx_vel", "rootz_vel", "rooty_angvel") + tuple(f"{j}_angvel" for j in joints)
+    return pos + vel
+
+
+DOMAINS = {
+    "halfcheetah": DomainSpec("halfcheetah", 0, "halfcheetah", _planar(_CHEETAH_JOINTS), tuple(f"{j}_torque" for j in _CHEETAH_JOINTS)),
+    "hopper": DomainSpec("hopper", 1, "hopper", _planar(_HOPPER_JOINTS), tuple(f"{j}_torque" for j in _HOPPER_JOINTS)),
+    "walker2d": DomainSpec("walker2d", 2, "walker2d", _planar(_WALKER_JOINTS), tuple(f"{j}_torque" for j in _WALKER_JOINTS)),
+    "ant": DomainSpec(
+        "ant", 3, "ant",
+        ("torso_z", "torso_qw", "torso_qx", "torso_qy", "torso_qz") + tuple(f"{j}_angle" for j in _ANT_JOINTS)
+        + ("torso_vx", "torso_vy", "torso_vz", "torso_wx", "torso_wy", "torso_wz") + tuple(f"{j}_angvel" for j in _ANT_JOINTS),
+        tuple(f"{j}_torque" for j in _ANT_JOINTS),
+    ),
+}
+MAX_STEP_LEN = max(d.step_len for d in DOMAINS.values())  # 35 (ant: 27 + 8)
+
+
+def resolve_domains(domains) -> list:
+    """'all', 'hopper', 'hopper,ant' or a list of names -> list of domain names, in DOMAINS order."""
+    names = domains.split(",") if isinstance(domains, str) else list(domains)
+    names = [n.strip() for n in names if n.strip()]
+    if names == ["all"]:
+        return list(DOMAINS)
+    unknown = [n for n in names if n not in DOMAINS]
+    if unknown or not names:
+        raise ValueError(f"unknown domain(s) {unknown or names}; valid: {', '.join(DOMAINS)} or 'all'")
+    return [n for n in DOMAINS if n in names]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tokenizer: Gato's mu-law companding, clip to [-1, 1], uniform bins.
+
+
+@dataclass
+class Tokenizer:
+    num_bins: int = 1024
+    mu: float = 100.0
+    M: float = 256.0
+
+    # vocabulary layout (see the module docstring)
+    @property
+    def mask_token(self) -> int:
+        return self.num_bins
+
+    def env_token(self, domain: str) -> int:
+        return self.num_bins + 1 + DOMAINS[domain].index
+
+    @property
+    def pad_token(self) -> int:
+        return self.num_bins + 1 + len(DOMAINS)
+
+    @property
+    def vocab_size(self) -> int:
+        return self.pad_token + 1
+
+    def mu_law(self, x):
+        """Real values -> [-1, 1] (numpy or torch)."""
+        if isinstance(x, torch.Tensor):
+            y = torch.sign(x) * torch.log1p(torch.abs(x) * self.mu) / math.log1p(self.M * self.mu)
+            return y.clamp(-1.0, 1.0)
+        with np.errstate(over="ignore"):  # |x| * mu may overflow to inf for huge x: it clips to 1
+            y = np.sign(x) * np.log1p(np.abs(x) * self.mu) / math.log1p(self.M * self.mu)
+        return np.clip(y, -1.0, 1.0)
+
+    def inverse_mu_law(self, y):
+        lib = torch if isinstance(y, torch.Tensor) else np
+        return lib.sign(y) * lib.expm1(lib.abs(y) * math.log1p(self.M * self.mu)) / self.mu
+
+    def encode(self, values, name: str = "values"):
+        """Real values -> int64 bins in [0, num_bins). NaN or inf raises ValueError naming `name`."""
+        if isinstance(values, torch.Tensor):
+            x = values if values.is_floating_point() else values.float()
+            bad = int((~torch.isfinite(x)).sum())
+        else:
+            x = np.asarray(values, dtype=np.float64)
+            bad = int((~np.isfinite(x)).sum())
+        if bad:
+            raise ValueError(f"{name}: {bad} of {x.size if isinstance(x, np.ndarray) else x.numel()} values are NaN or inf")
+        bins = (self.mu_law(x) + 1.0) * (self.num_bins / 2)
+        if isinstance(bins, torch.Tensor):
+            return bins.long().clamp_(0, self.num_bins - 1)  # 1.0 lands in the last bin
+        return np.clip(bins.astype(np.int64), 0, self.num_bins - 1)
+
+    def decode(self, bins):
+        """Bins -> real values at the bin centres (float32 for numpy, float for torch)."""
+        if isinstance(bins, torch.Tensor):
+            centre = (bins.float() + 0.5) * (2.0 / self.num_bins) - 1.0
+            return self.inverse_mu_law(centre)
+        centre = (np.asarray(bins, dtype=np.float64) + 0.5) * (2.0 / self.num_bins) - 1.0
+        return self.inverse_mu_law(centre).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sequences: steps -> tokens -> context windows.
+
+KIND_PAD, KIND_ENV, KIND_STATE, KIND_ACTION = 0, 1, 2, 3
+
+
+def step_tokens(tokenizer: Tokenizer, observations, actions):
+    """(N, K) observations and (N, L) actions -> (N, K + L) int64 tokens, one row per step."""
+    obs = tokenizer.encode(observations, "observations")
+    act = tokenizer.encode(actions, "actions")
+    return torch.cat([obs, act], -1) if isinstance(obs, torch.Tensor) else np.concatenate([obs, act], -1)
+
+
+def cut_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokenizer, context_len: int = 128):
+    """Cut context windows that end on the complete state of each step in `ends`.
+
+    tokens: (N, K + L) step tokens of one domain (several episodes back to back), numpy or torch.
+    episode_start: (N,) index of the first step of each step's episode (windows never go before it).
+    ends: (B,) step indices t; window b ends on s_t and never includes a_t.
+    Returns a dict of (B, context_len) torch tensors on `tokens`' device: `tokens`, `components`
+    (index within the step, 1-based; 0 for ENV and PAD), `kinds` (KIND_*), `valid` (False on padding),
+    and `length` (B,), the number of real tokens (the last observed token is at `length - 1`).
+    """
+    spec = DOMAINS[domain]
+    tokens = torch.as_tensor(tokens)
+    device = tokens.device
+    step_len = spec.step_len
+    ends = torch.as_tensor(ends, device=device).long()
+    first = torch.as_tensor(episode_start, device=device).long()[ends] * step_len
+    stop = ends * step_len + spec.obs_dim  # one past the last state component of s_t in the flat stream
+    start = torch.maximum(first, stop - (context_len - 1))
+    flat_idx = start[:, None] + torch.arange(context_len - 1, device=device)  # (B, C-1)
+    valid = flat_idx < stop[:, None]
+    flat_idx = torch.where(valid, flat_idx, stop[:, None] - 1)  # any in-range index; masked below
+    body = tokens.reshape(-1)[flat_idx]
+    pos = flat_idx % step_len
+    body = torch.where(valid, body, tokenizer.pad_token)
+    components = torch.where(valid, pos + 1, 0)
+    kinds = torch.where(valid, torch.where(pos < spec.obs_dim, KIND_STATE, KIND_ACTION), KIND_PAD)
+    B = len(ends)
+    col = lambda v: torch.full((B, 1), v, dtype=torch.long, device=device)  # noqa: E731
+    return {
+        "tokens": torch.cat([col(tokenizer.env_token(domain)), body], 1),
+        "components": torch.cat([col(0), components], 1),
+        "kinds": torch.cat([col(KIND_ENV), kinds], 1),
+        "valid": torch.cat([torch.ones(B, 1, dtype=torch.bool, device=device), valid], 1),
+        "length": 1 + valid.sum(1),
+    }
+
+
+# ----------------------------------------------------------------------------------------------------
+# Transformer (nanoGPT-like: pre-LN blocks, SDPA attention, GELU MLP), plus rotary positions.
+
+
+@dataclass
+class TransformerConfig:
+    """Paper configuration (Table 7): 10 layers, 8 heads, width 256, context 128, 1024 bins, GELU.
+
+    The paper reports models under 7M parameters. With GPT-2's 4x-wide MLP, 10 x 256 would be 8.4M,
+    so the MLP here is 2x wide (512 hidden units): 5.8M parameters in all (tested).
+    """
+
+    n_layer: int = 10
+    n_head: int = 8
+    n_embd: int = 256
+    mlp_ratio: int = 2
+    context_len: int = 128
+    vocab_size: int = 1024 + 1 + len(DOMAINS) + 1  # value bins, MASK, environment tokens, PAD
+    num_bins: int = 1024  # the output head predicts value bins only
+    num_components: int = MAX_STEP_LEN + 1  # component index 0 is ENV / PAD
+    dropout: float = 0.0
+    rope_base: float = 10000.0
+
+
+def rotary(x, base: float):
+    """Rotate (B, H, T, hd) queries or keys by their sequence position (RoPE, half-split form)."""
+    T, hd = x.shape[-2], x.shape[-1]
+    inv_freq = 1.0 / base ** (torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd)
+    angles = torch.arange(T, device=x.device, dtype=torch.float32)[:, None] * inv_freq  # (T, hd/2)
+    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
+    x1, x2 = x[..., : hd // 2], x[..., hd // 2 :]
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], -1)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        assert cfg.n_embd % cfg.n_head == 0
+        self.n_head, self.dropout, self.rope_base = cfg.n_head, cfg.dropout, cfg.rope_base
+        self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
+        self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+
+    def forward(self, x, attn_mask, causal):
+        B, T, D = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)  # (B, H, T, hd)
+        q, k = rotary(q, self.rope_base), rotary(k, self.rope_base)
+        drop = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=drop, is_causal=causal and attn_mask is None)
+        return self.proj(y.transpose(1, 2).reshape(B, T, D))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.n_embd), nn.LayerNorm(cfg.n_embd)
+        self.attn = SelfAttention(cfg)
+        hidden = cfg.mlp_ratio * cfg.n_embd
+        self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, hidden), nn.GELU(), nn.Linear(hidden, cfg.n_embd), nn.Dropout(cfg.dropout))
+
+    def forward(self, x, attn_mask, causal):
+        x = x + self.attn(self.ln1(x), attn_mask, causal)
+        return x + self.mlp(self.ln2(x))
+
+
+class Transformer(nn.Module):
+    """Token + component-position embeddings, rotary sequence positions, pre-LN blocks, bin head.
+
+    forward(tokens, components, valid, causal) -> final hidden states (B, T, n_embd), after the last
+    LayerNorm; `logits(hidden)` -> (B, T, num_bins). Pass `embeddings` (B, T, n_embd) instead of
+    `tokens` to feed already-embedded inputs (the modality-level baselines). `valid` (B, T) marks real
+    tokens: padded keys are never attended to, so padding cannot change real positions.
+    """
+
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.tok_emb = nn.Embedding(cfg.vocab_size, cfg.n_embd)
+        self.comp_emb = nn.Embedding(cfg.num_components, cfg.n_embd)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(cfg.n_embd)
+        self.head = nn.Linear(cfg.n_embd, cfg.num_bins)
+        self.apply(self._init_weights)
+        for name, p in self.named_parameters():  # GPT-2: scale the residual projections by depth
+            if name.endswith("attn.proj.weight") or name.endswith("mlp.2.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * cfg.n_layer))
+
+    @staticmethod
+    def _init_weights(m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, mean=0.0, std=0.02)
+        if isinstance(m, nn.Linear) and m.bias is not None:
+            nn.init.zeros_(m.bias)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def forward(self, tokens=None, components=None, valid=None, causal: bool = False, embeddings=None):
+        x = self.tok_emb(tokens) if embeddings is None else embeddings  # (B, T, D)
+        B, T, _ = x.shape
+        if T > self.cfg.context_len:
+            raise ValueError(f"sequence of {T} tokens is longer than the context of {self.cfg.context_len}")
+        if components is not None:
+            x = x + self.comp_emb(components)
+        attn_mask = None
+        if valid is not None and not bool(valid.all()):
+            # (B, 1, T, T): real keys only, causal if asked; every query sees itself, so that padded
+            # rows are never empty (an empty row would give NaN)
+            allowed = valid[:, None, None, :].expand(B, 1, T, T)
+            if causal:
+                allowed = allowed & torch.ones(T, T, dtype=torch.bool, device=x.device).tril()
+            attn_mask = allowed | torch.eye(T, dtype=torch.bool, device=x.device)
+        x = self.drop(x)
+        for block in self.blocks:
+            x = block(x, attn_mask, causal)
+        return self.ln_f(x)
+
+    def logits(self, hidden):
+        return self.head(hidden)  # (B, T, num_bins)

@@ -1,0 +1,255 @@
+"""Unit tests of common.py: domains, tokenizer, windows and transformer."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import common
+from common import DOMAINS, KIND_ACTION, KIND_ENV, KIND_PAD, KIND_STATE, Tokenizer, Transformer, TransformerConfig
+
+
+# ---------------------------------------------------------------------------------------------- domains
+
+
+def test_domain_sizes_match_brax_014():
+    sizes = {name: (spec.obs_dim, spec.act_dim) for name, spec in DOMAINS.items()}
+    assert sizes == {"halfcheetah": (17, 6), "hopper": (11, 3), "walker2d": (17, 6), "ant": (27, 8)}
+    for spec in DOMAINS.values():
+        names = spec.obs_names + spec.act_names
+        assert len(set(names)) == len(names), f"{spec.name} has repeated component names"
+
+
+def test_resolve_domains():
+    assert common.resolve_domains("all") == list(DOMAINS)
+    assert common.resolve_domains("ant,hopper") == ["hopper", "ant"]
+    assert common.resolve_domains(["walker2d"]) == ["walker2d"]
+    with pytest.raises(ValueError, match="valid: halfcheetah, hopper, walker2d, ant"):
+        common.resolve_domains("humanoid")
+    with pytest.raises(ValueError):
+        common.resolve_domains("")
+
+
+# -------------------------------------------------------------------------------------------- tokenizer
+
+
+def gato_bins(x, mu=100.0, M=256.0, bins=1024):
+    """The formula of Gato's appendix B, written out independently of common.py."""
+    out = []
+    for v in np.asarray(x, dtype=np.float64).ravel():
+        v = math.copysign(min(abs(v), 1e300), v)  # |v| * mu must not overflow; 1e300 clips to 1 anyway
+        c = math.copysign(1.0, v) * math.log(abs(v) * mu + 1.0) / math.log(M * mu + 1.0)
+        c = min(max(c, -1.0), 1.0)
+        out.append(min(int(math.floor((c + 1.0) / 2.0 * bins)), bins - 1))
+    return np.array(out).reshape(np.shape(x))
+
+
+def random_magnitudes(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-6, 4, n)
+
+
+def test_encode_matches_gato_formula():
+    tok = Tokenizer()
+    x = random_magnitudes(20000)
+    np.testing.assert_array_equal(tok.encode(x), gato_bins(x))
+
+
+def test_encode_edges():
+    tok = Tokenizer()
+    edge = 256.0  # mu-law(M) = 1.0 exactly
+    x = np.array([0.0, -0.0, edge, -edge, 1e30, -1e30, np.finfo(np.float64).max])
+    bins = tok.encode(x)
+    np.testing.assert_array_equal(bins, gato_bins(x))
+    assert bins.tolist() == [512, 512, 1023, 0, 1023, 0, 1023]
+    assert bins.min() >= 0 and bins.max() < tok.num_bins
+
+
+def test_torch_and_numpy_agree():
+    tok = Tokenizer()
+    x = random_magnitudes(5000, seed=1)
+    np.testing.assert_array_equal(tok.encode(torch.tensor(x)).numpy(), tok.encode(x))
+    b = np.arange(tok.num_bins)
+    np.testing.assert_allclose(tok.decode(torch.tensor(b)).numpy(), tok.decode(b), rtol=1e-5, atol=1e-9)
+    assert tok.encode(torch.zeros(3, dtype=torch.float32)).dtype == torch.int64
+
+
+def test_decode_error_within_half_a_bin_in_mu_law_space():
+    tok = Tokenizer()
+    x = np.concatenate([random_magnitudes(20000, seed=2), [0.0, 255.9, -255.9]])
+    err = np.abs(tok.mu_law(tok.decode(tok.encode(x)).astype(np.float64)) - tok.mu_law(x))
+    half_bin = 1.0 / tok.num_bins
+    assert err.max() <= half_bin * (1 + 1e-4)
+
+
+def test_decode_is_monotone_and_round_trips_bins():
+    tok = Tokenizer()
+    centres = tok.decode(np.arange(tok.num_bins))
+    assert np.all(np.diff(centres) > 0)
+    np.testing.assert_array_equal(tok.encode(centres), np.arange(tok.num_bins))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_rejected(bad):
+    tok = Tokenizer()
+    x = np.array([0.0, 1.0, bad, bad])
+    with pytest.raises(ValueError, match=r"observations: 2 of 4 values are NaN or inf"):
+        tok.encode(x, "observations")
+    with pytest.raises(ValueError, match=r"actions: 2 of 4"):
+        tok.encode(torch.tensor(x), "actions")
+
+
+def test_vocabulary_layout():
+    tok = Tokenizer()
+    specials = [tok.mask_token, tok.pad_token] + [tok.env_token(d) for d in DOMAINS]
+    assert min(specials) == tok.num_bins and len(set(specials)) == len(specials)
+    assert tok.vocab_size == max(specials) + 1 == TransformerConfig().vocab_size
+
+
+# ---------------------------------------------------------------------------------------------- windows
+
+
+def synthetic_dataset(domain, lengths, seed=0):
+    spec = DOMAINS[domain]
+    rng = np.random.default_rng(seed)
+    n = sum(lengths)
+    obs = rng.normal(size=(n, spec.obs_dim))
+    act = rng.uniform(-1, 1, size=(n, spec.act_dim))
+    episode_start = np.repeat(np.cumsum([0] + lengths[:-1]), lengths)
+    return obs, act, episode_start
+
+
+@pytest.mark.parametrize("domain", list(DOMAINS))
+def test_windows_layout(domain):
+    spec, tok = DOMAINS[domain], Tokenizer()
+    obs, act, start = synthetic_dataset(domain, [40, 3, 25])
+    steps = common.step_tokens(tok, obs, act)
+    ends = np.arange(len(obs))
+    w = common.cut_windows(steps, start, ends, domain, tok, context_len=128)
+    assert w["tokens"].shape == (len(ends), 128)
+    assert (w["tokens"][:, 0] == tok.env_token(domain)).all() and (w["kinds"][:, 0] == KIND_ENV).all()
+    for b, t in enumerate(ends):
+        n = int(w["length"][b])
+        toks, comps, kinds = w["tokens"][b], w["components"][b], w["kinds"][b]
+        # the window ends on the last component of the complete state s_t
+        assert comps[n - 1] == spec.obs_dim and kinds[n - 1] == KIND_STATE
+        assert toks[n - spec.obs_dim : n].tolist() == steps[t, : spec.obs_dim].tolist()
+        # the body is the flat episode stream just before, truncated at the start, never crossing episodes
+        stream = steps[start[t] : t + 1].reshape(-1)[: (t - start[t]) * spec.step_len + spec.obs_dim]
+        assert toks[1:n].tolist() == stream[-(n - 1) :].tolist()
+        assert n == min(128, 1 + len(stream))
+        # component indices and kinds follow the position within a step
+        pos = (np.arange(len(stream)) % spec.step_len)[-(n - 1) :]
+        assert comps[1:n].tolist() == (pos + 1).tolist()
+        expected_kinds = np.where(pos < spec.obs_dim, KIND_STATE, KIND_ACTION)
+        assert kinds[1:n].tolist() == expected_kinds.tolist()
+        # padding after the end: PAD token, index 0, invalid
+        assert (toks[n:] == tok.pad_token).all() and (comps[n:] == 0).all() and (kinds[n:] == KIND_PAD).all()
+        assert w["valid"][b, :n].all() and not w["valid"][b, n:].any()
+
+
+def test_windows_of_a_new_episode_hold_only_its_first_state():
+    tok = Tokenizer()
+    obs, act, start = synthetic_dataset("hopper", [40, 30], seed=3)
+    steps = common.step_tokens(tok, obs, act)
+    w = common.cut_windows(steps, start, np.array([40]), "hopper", tok)
+    assert int(w["length"][0]) == 1 + 11
+    assert w["tokens"][0, 1:12].tolist() == steps[40, :11].tolist()
+
+
+def test_full_windows_are_truncated_at_the_start():
+    tok = Tokenizer()
+    obs, act, start = synthetic_dataset("ant", [50])
+    steps = common.step_tokens(tok, obs, act)
+    w = common.cut_windows(torch.as_tensor(steps), torch.as_tensor(start), torch.tensor([49]), "ant", tok)
+    assert int(w["length"][0]) == 128 and w["valid"].all()
+    # 127 = 27 + 2 * 35 + 30: s_49, steps 47 and 48, and the last 30 tokens of step 46, which is cut
+    # inside its state: the first body token is s_46^5, component index 6
+    assert int(w["components"][0, 1]) == 6 and int(w["kinds"][0, 1]) == KIND_STATE
+
+
+# ------------------------------------------------------------------------------------------ transformer
+
+
+def test_paper_configuration_under_7m_parameters():
+    cfg = TransformerConfig()
+    assert (cfg.n_layer, cfg.n_head, cfg.n_embd, cfg.context_len, cfg.num_bins) == (10, 8, 256, 128, 1024)
+    n = Transformer(cfg).num_parameters()
+    assert 5e6 < n < 7e6, n
+
+
+def small_model(seed=0):
+    torch.manual_seed(seed)
+    return Transformer(TransformerConfig(n_layer=2, n_head=2, n_embd=32, context_len=32)).eval()
+
+
+def random_batch(B=3, T=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    tokens = torch.randint(0, 1024, (B, T), generator=g)
+    components = torch.randint(0, common.MAX_STEP_LEN + 1, (B, T), generator=g)
+    return tokens, components
+
+
+def test_causal_output_ignores_the_future():
+    model, (tokens, comps) = small_model(), random_batch()
+    t = 12
+    changed = tokens.clone()
+    changed[:, t + 1 :] = torch.randint(0, 1024, changed[:, t + 1 :].shape)
+    with torch.no_grad():
+        a, b = model(tokens, comps, causal=True), model(changed, comps, causal=True)
+    torch.testing.assert_close(a[:, : t + 1], b[:, : t + 1])
+    assert not torch.allclose(a[:, t + 1 :], b[:, t + 1 :])
+
+
+def test_bidirectional_output_sees_the_future():
+    model, (tokens, comps) = small_model(), random_batch()
+    changed = tokens.clone()
+    changed[:, -1] = (changed[:, -1] + 7) % 1024
+    with torch.no_grad():
+        a, b = model(tokens, comps), model(changed, comps)
+    assert not torch.allclose(a[:, 0], b[:, 0])
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_padding_does_not_change_real_positions(causal):
+    model, (tokens, comps) = small_model(), random_batch()
+    valid = torch.ones_like(tokens, dtype=torch.bool)
+    valid[:, 20:] = False
+    changed = tokens.clone()
+    changed[:, 20:] = torch.randint(0, 1024, changed[:, 20:].shape)
+    with torch.no_grad():
+        a = model(tokens, comps, valid, causal=causal)
+        b = model(changed, comps, valid, causal=causal)
+        c = model(tokens[:, :20], comps[:, :20], causal=causal)  # no padding at all
+    assert torch.isfinite(a).all()
+    torch.testing.assert_close(a[:, :20], b[:, :20])
+    torch.testing.assert_close(a[:, :20], c, rtol=1e-5, atol=1e-5)
+
+
+def test_component_embedding_and_embeddings_input():
+    model, (tokens, comps) = small_model(), random_batch()
+    with torch.no_grad():
+        a = model(tokens, comps)
+        b = model(tokens, (comps + 1) % (common.MAX_STEP_LEN + 1))
+        c = model(embeddings=model.tok_emb(tokens), components=comps)
+        logits = model.logits(a)
+    assert not torch.allclose(a, b)
+    torch.testing.assert_close(a, c)
+    assert logits.shape == (3, 32, 1024)
+
+
+def test_too_long_sequence_is_an_error():
+    model = small_model()
+    with pytest.raises(ValueError, match="longer than the context"):
+        model(torch.zeros(1, 33, dtype=torch.long))
+
+
+def test_gradients_flow_through_padded_batch():
+    model, (tokens, comps) = small_model(), random_batch()
+    model.train()
+    valid = torch.ones_like(tokens, dtype=torch.bool)
+    valid[0, 5:] = False
+    loss = model.logits(model(tokens, comps, valid, causal=True)).logsumexp(-1)[valid].mean()
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
