@@ -1,0 +1,379 @@
+"""Collect PASTA's offline datasets: train SAC agents on Brax and keep the latest 20% of their trajectories.
+
+The whole loop is JAX: Brax step, replay insert and gradient updates run in one `jax.lax.scan`, and the
+agents (seeds) of a domain train side by side under `jax.vmap`. One dataset per domain is written to
+`<output-dir>/<domain>.npz` (layout in the README, "Dataset format"), with its metadata inside.
+
+    python collect_sac.py --domains hopper --output-dir data/sac
+"""
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from functools import partial
+
+import numpy as np
+import tyro
+
+import common
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    domains: str = "all"
+    """one domain, a comma-separated list, or `all` (halfcheetah, hopper, walker2d, ant)"""
+    seed: int = 1
+    """seed of the first agent; agent i uses seed + i"""
+    num_agents: int = 2
+    """SAC agents (seeds) trained at once per domain (paper: 10)"""
+    total_timesteps: int = 100_000
+    """environment steps per agent (paper: 5,000,000)"""
+    num_envs: int = 16
+    """parallel environments per agent"""
+    backend: str = "positional"
+    """Brax physics backend: positional (descends from the paper's Brax 0.0.15 'pbd'), spring, generalized or mjx"""
+    episode_length: int = 1000
+    """time limit of an episode (paper: 1000)"""
+    keep_fraction: float = 0.2
+    """share of each agent's transitions kept, its latest complete episodes (paper: 0.2)"""
+
+    # SAC, paper's appendix table
+    learning_rate: float = 3e-4
+    """Adam step size of actor, critics and temperature"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """target smoothing coefficient"""
+    batch_size: int = 256
+    """minibatch size"""
+    hidden_size: int = 256
+    """units in each of the 2 hidden layers (ReLU)"""
+    buffer_size: int = 1_000_000
+    """replay buffer size per agent (must hold at least keep_fraction of total_timesteps)"""
+    updates_per_step: float = 1.0
+    """gradient steps per environment step of an agent (paper: 1)"""
+    learning_starts: int = 5_000
+    """environment steps per agent with uniform random actions before learning starts"""
+
+    # outputs
+    num_eval_envs: int = 64
+    """rollouts per agent for the expert return, and rollouts for the random return"""
+    chunk_steps: int = 200
+    """iterations (one batched env step each) per compiled call: the granularity of logs and progress"""
+    output_dir: str = "data/sac"
+    """where the datasets go (the shipped demo dataset lives in data/demo and is never the default)"""
+    overwrite: bool = False
+    """replace existing datasets"""
+    wandb_mode: str = "offline"
+    """wandb mode: online, offline or disabled"""
+    wandb_project: str = "pasta"
+    """wandb project"""
+    wandb_entity: str | None = None
+    """wandb entity (team)"""
+
+
+def check_args(args: Args) -> list:
+    try:
+        domains = common.resolve_domains(args.domains)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    for name in ("num_agents", "total_timesteps", "num_envs", "batch_size", "buffer_size", "num_eval_envs", "chunk_steps", "episode_length"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not 0 < args.keep_fraction <= 1:
+        raise SystemExit(f"error: --keep-fraction must be in (0, 1], got {args.keep_fraction}")
+    if args.updates_per_step * args.num_envs < 0.5:
+        raise SystemExit(f"error: --updates-per-step x --num-envs must be at least one update per iteration, got {args.updates_per_step}")
+    if args.backend not in ("positional", "spring", "generalized", "mjx"):
+        raise SystemExit(f"error: unknown --backend {args.backend!r}; valid: positional, spring, generalized, mjx")
+    if args.buffer_size < args.keep_fraction * args.total_timesteps + args.episode_length * args.num_envs:
+        raise SystemExit("error: --buffer-size must hold keep_fraction * total_timesteps plus one episode per env")
+    for d in domains:
+        path = os.path.join(args.output_dir, f"{d}.npz")
+        if os.path.exists(path) and not args.overwrite:
+            raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
+    return domains
+
+
+def select_latest(episode_ends, episode_lengths, total_transitions: int, keep_fraction: float):
+    """Indices of the latest complete episodes that together cover `keep_fraction` of all transitions.
+
+    episode_ends: (E,) time at which each episode ended; episode_lengths: (E,) its number of steps;
+    total_transitions: every transition the agent produced (complete episodes or not).
+    """
+    order = np.argsort(-np.asarray(episode_ends), kind="stable")  # newest first
+    covered = np.cumsum(np.asarray(episode_lengths)[order])
+    target = keep_fraction * total_transitions
+    n = int(np.searchsorted(covered, target, side="left")) + 1  # smallest count that reaches the target
+    return np.sort(order[: min(n, len(order))])
+
+
+def split_episodes(dones, t0: int):
+    """Episodes of one env's time-ordered history: (start, stop, end_time) for each complete one.
+
+    dones: (T,) bool, True on the last step of an episode. t0: global time of dones[0]. The first episode
+    is complete only when the history starts at time 0 (otherwise its start fell out of the buffer).
+    """
+    ends = np.flatnonzero(dones)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    keep = np.ones(len(ends), bool)
+    if t0 > 0 and len(ends):
+        keep[0] = False
+    return [(int(s), int(e) + 1, t0 + int(e)) for s, e, k in zip(starts, ends, keep) if k]
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    domains = check_args(args)
+
+    import brax
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from brax import envs
+    from tqdm import tqdm
+
+    run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    os.makedirs(args.output_dir, exist_ok=True)
+    import wandb
+
+    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=asdict(args), dir=run_dir)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"args": asdict(args), "command": " ".join(sys.argv)}, f, indent=2)
+
+    LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+    class Actor(nn.Module):
+        act_dim: int
+        hidden: int
+
+        @nn.compact
+        def __call__(self, obs):
+            x = nn.relu(nn.Dense(self.hidden)(obs))
+            x = nn.relu(nn.Dense(self.hidden)(x))
+            mean, log_std = nn.Dense(self.act_dim)(x), nn.Dense(self.act_dim)(x)
+            log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(log_std) + 1)  # CleanRL's squash
+            return mean, log_std
+
+    class TwinCritic(nn.Module):
+        hidden: int
+
+        @nn.compact
+        def __call__(self, obs, act):
+            qs = []
+            for _ in range(2):
+                x = jnp.concatenate([obs, act], -1)
+                x = nn.relu(nn.Dense(self.hidden)(x))
+                x = nn.relu(nn.Dense(self.hidden)(x))
+                qs.append(nn.Dense(1)(x)[..., 0])
+            return jnp.stack(qs)  # (2, B)
+
+    def sample_action(actor, params, obs, key):
+        mean, log_std = actor.apply(params, obs)
+        u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        # log N(u) - log|d tanh(u)/du|, the correction written stably
+        logp = (-0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+        logp -= (2 * (jnp.log(2.0) - u - jax.nn.softplus(-2 * u))).sum(-1)
+        return jnp.tanh(u), logp
+
+    def tree_where(cond, a, b):  # per-env select between two batched env states
+        return jax.tree.map(lambda x, y: jnp.where(cond.reshape(cond.shape + (1,) * (x.ndim - cond.ndim)), x, y), a, b)
+
+    summary = {}
+    for domain in domains:
+        spec = common.DOMAINS[domain]
+        A, E, K, L = args.num_agents, args.num_envs, spec.obs_dim, spec.act_dim
+        iterations = -(-args.total_timesteps // E)
+        iterations = -(-iterations // args.chunk_steps) * args.chunk_steps  # whole chunks
+        cap = min(args.buffer_size // E, iterations)  # buffer rows; each row holds one step of every env
+        updates = int(round(args.updates_per_step * E))
+        start_iter = -(-args.learning_starts // E)
+        env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=A * E, backend=args.backend)
+        actor, critic = Actor(L, args.hidden_size), TwinCritic(args.hidden_size)
+        adam = optax.adam(args.learning_rate)
+
+        def init_learner(key):
+            ka, kc = jax.random.split(key)
+            actor_params = actor.init(ka, jnp.zeros((1, K)))
+            critic_params = critic.init(kc, jnp.zeros((1, K)), jnp.zeros((1, L)))
+            log_alpha = jnp.zeros(())
+            return dict(actor=actor_params, critic=critic_params, target=critic_params, log_alpha=log_alpha,
+                        actor_opt=adam.init(actor_params), critic_opt=adam.init(critic_params), alpha_opt=adam.init(log_alpha))
+
+        def sac_update(learner, buffer, filled, key):
+            """One SAC gradient step of one agent (CleanRL's losses, automatic temperature)."""
+            kt, ke, kn, kp = jax.random.split(key, 4)
+            t, e = jax.random.randint(kt, (args.batch_size,), 0, filled), jax.random.randint(ke, (args.batch_size,), 0, E)
+            obs, act, rew, next_obs, term = (buffer[k][t, e] for k in ("obs", "act", "rew", "next_obs", "term"))
+            alpha = jnp.exp(learner["log_alpha"])
+            next_act, next_logp = sample_action(actor, learner["actor"], next_obs, kn)
+            next_q = critic.apply(learner["target"], next_obs, next_act).min(0) - alpha * next_logp
+            target_q = jax.lax.stop_gradient(rew + args.gamma * (1.0 - term) * next_q)
+
+            def critic_loss(p):
+                return ((critic.apply(p, obs, act) - target_q) ** 2).mean(1).sum()
+
+            q_loss, grads = jax.value_and_grad(critic_loss)(learner["critic"])
+            upd, critic_opt = adam.update(grads, learner["critic_opt"])
+            critic_params = optax.apply_updates(learner["critic"], upd)
+
+            def actor_loss(p):
+                a, logp = sample_action(actor, p, obs, kp)
+                return (alpha * logp - critic.apply(critic_params, obs, a).min(0)).mean(), logp
+
+            (pi_loss, logp), grads = jax.value_and_grad(actor_loss, has_aux=True)(learner["actor"])
+            upd, actor_opt = adam.update(grads, learner["actor_opt"])
+            actor_params = optax.apply_updates(learner["actor"], upd)
+            entropy_gap = jax.lax.stop_gradient(logp).mean() - L  # target entropy -|A|
+            grad = jax.grad(lambda la: -la * entropy_gap)(learner["log_alpha"])
+            upd, alpha_opt = adam.update(grad, learner["alpha_opt"])
+            target = jax.tree.map(lambda t_, c: (1 - args.tau) * t_ + args.tau * c, learner["target"], critic_params)
+            new = dict(actor=actor_params, critic=critic_params, target=target, log_alpha=optax.apply_updates(learner["log_alpha"], upd),
+                       actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt)
+            return new, jnp.stack([q_loss, pi_loss, alpha])
+
+        def iteration(carry, it):
+            learner, buffer, env_state, first_state, ep_return, stats, key = carry
+            key, ka, kr, ku = jax.random.split(key, 4)
+            obs = env_state.obs.reshape(A, E, K)
+            policy_act, _ = jax.vmap(partial(sample_action, actor))(learner["actor"], obs, jax.random.split(ka, A))
+            random_act = jax.random.uniform(kr, (A, E, L), minval=-1.0, maxval=1.0)
+            act = jnp.where(it < start_iter, random_act, policy_act)
+            nstate = env.step(env_state, act.reshape(A * E, L))
+            done, trunc = nstate.done, nstate.info["truncation"]
+            row = it % cap
+            step = dict(obs=obs, act=act, rew=nstate.reward.reshape(A, E), next_obs=nstate.obs.reshape(A, E, K),
+                        term=(done * (1 - trunc)).reshape(A, E), done=done.reshape(A, E))
+            buffer = {k: buffer[k].at[:, row].set(v.astype(buffer[k].dtype)) for k, v in step.items()}
+            ep_return = ep_return + nstate.reward
+            stats = stats + jnp.stack([(ep_return * done).reshape(A, E).sum(1), done.reshape(A, E).sum(1)], 1)  # (A, 2)
+            ep_return = ep_return * (1 - done)
+            env_state = tree_where(done > 0, first_state, nstate)
+            filled = jnp.minimum(it + 1, cap)
+
+            def learn(learner):
+                def one(lr, k):
+                    return jax.vmap(sac_update, in_axes=(0, 0, None, 0))(lr, buffer, filled, jax.random.split(k, A))
+
+                learner, losses = jax.lax.scan(one, learner, jax.random.split(ku, updates))
+                return learner, losses.mean(0)
+
+            learner, losses = jax.lax.cond(it >= start_iter, learn, lambda lr: (lr, jnp.zeros((A, 3))), learner)
+            return (learner, buffer, env_state, first_state, ep_return, stats, key), losses
+
+        @jax.jit
+        def train_chunk(learner, buffer, env_state, ep_return, key, it0):
+            key, kr = jax.random.split(key)
+            first_state = env.reset(kr)  # fresh start states for the episodes that begin in this chunk
+            carry = (learner, buffer, env_state, first_state, ep_return, jnp.zeros((A, 2)), key)
+            carry, losses = jax.lax.scan(iteration, carry, it0 + jnp.arange(args.chunk_steps))
+            learner, buffer, env_state, _, ep_return, stats, key = carry
+            return learner, buffer, env_state, ep_return, key, stats, losses.mean(0)
+
+        key = jax.random.PRNGKey(args.seed)
+        key, kenv = jax.random.split(key)
+        learner = jax.vmap(init_learner)(jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(A)]))
+        shapes = dict(obs=K, act=L, rew=None, next_obs=K, term=None, done=None)
+        buffer = {k: jnp.zeros((A, cap, E) + ((d,) if d else ()), jnp.bool_ if k == "done" else jnp.float32) for k, d in shapes.items()}
+        env_state = env.reset(kenv)
+        ep_return = jnp.zeros(A * E)  # returns of the episodes under way
+        curve, t_start = [], time.time()
+        pbar = tqdm(range(0, iterations, args.chunk_steps), desc=f"{domain} SAC", unit="chunk")
+        for it0 in pbar:
+            learner, buffer, env_state, ep_return, key, stats, losses = train_chunk(learner, buffer, env_state, ep_return, key, it0)
+            stats, losses = np.asarray(stats), np.asarray(losses)
+            if not np.isfinite(losses).all() or not np.isfinite(np.asarray(env_state.obs)).all():
+                raise SystemExit(f"error: NaN in the SAC learner ({domain}, after {(it0 + args.chunk_steps) * E} steps per agent); lower --learning-rate")
+            env_steps = (it0 + args.chunk_steps) * E
+            mean_return = np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan)
+            if stats[:, 1].any():
+                curve.append([env_steps, [None if np.isnan(r) else float(r) for r in mean_return]])
+            sps = env_steps * A / (time.time() - t_start)
+            pbar.set_postfix(ret=f"{np.nanmean(mean_return):.0f}" if stats[:, 1].any() else "-", steps=env_steps, sps=f"{sps:.0f}")
+            wandb.log({f"{domain}/episode_return": float(np.nanmean(mean_return)) if stats[:, 1].any() else None,
+                       f"{domain}/critic_loss": float(losses[:, 0].mean()), f"{domain}/actor_loss": float(losses[:, 1].mean()),
+                       f"{domain}/alpha": float(losses[:, 2].mean()), f"{domain}/steps_per_second": sps, f"{domain}/env_steps": env_steps})
+        train_time = time.time() - t_start
+
+        # expert and random references: deterministic final policies, and uniform random actions
+        n = args.num_eval_envs
+        eval_env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=(A + 1) * n, backend=args.backend)
+
+        @jax.jit
+        def evaluate(actor_params, key):
+            key, kr = jax.random.split(key)
+
+            def step(carry, _):
+                state, total, alive, key = carry
+                key, ka = jax.random.split(key)
+                obs = state.obs.reshape(A + 1, n, K)
+                policy = jnp.tanh(jax.vmap(actor.apply)(actor_params, obs[:A])[0])
+                act = jnp.concatenate([policy, jax.random.uniform(ka, (1, n, L), minval=-1.0, maxval=1.0)])
+                state = eval_env.step(state, act.reshape(-1, L))
+                total = total + alive * state.reward
+                return (state, total, alive * (1 - state.done), key), None
+
+            init = (eval_env.reset(kr), jnp.zeros((A + 1) * n), jnp.ones((A + 1) * n), key)
+            (_, total, _, _), _ = jax.lax.scan(step, init, None, args.episode_length)
+            return total.reshape(A + 1, n)
+
+        eval_returns = np.asarray(evaluate(learner["actor"], jax.random.PRNGKey(args.seed + 10_000)))
+        expert, random_ret = eval_returns[:A], eval_returns[A]
+
+        # the dataset: each agent's latest complete episodes, oldest first
+        total_iters = iterations
+        t0 = max(0, total_iters - cap)  # global time of the oldest buffer row
+        order = (np.arange(cap) + total_iters) % cap  # ring -> time order (rows hold t0 .. total_iters-1)
+        host = {k: np.asarray(v)[:, order] for k, v in buffer.items()}
+        columns = {k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "episode_starts")}
+        final_obs, ep_returns, ep_lengths, ep_agent = [], [], [], []
+        for a in range(A):
+            episodes = [(e, s, stop, end) for e in range(E) for (s, stop, end) in split_episodes(host["done"][a, :, e], t0)]
+            keep = select_latest([ep[3] for ep in episodes], [ep[2] - ep[1] for ep in episodes], total_iters * E, args.keep_fraction)
+            for i in sorted(keep, key=lambda i: episodes[i][3]):
+                e, s, stop, _ = episodes[i]
+                columns["observations"].append(host["obs"][a, s:stop, e])
+                columns["actions"].append(host["act"][a, s:stop, e])
+                columns["rewards"].append(host["rew"][a, s:stop, e])
+                columns["terminals"].append(host["term"][a, s:stop, e] > 0)
+                columns["timeouts"].append(host["done"][a, s:stop, e] & ~(host["term"][a, s:stop, e] > 0))
+                columns["episode_starts"].append(np.arange(s, stop) == s)
+                final_obs.append(host["next_obs"][a, stop - 1, e])
+                ep_returns.append(float(host["rew"][a, s:stop, e].sum()))
+                ep_lengths.append(stop - s)
+                ep_agent.append(a)
+        if not ep_returns:
+            raise SystemExit(f"error: no complete episode was recorded for {domain}; raise --total-timesteps")
+        data = {k: np.concatenate(v).astype(np.float32 if k in ("observations", "actions", "rewards") else bool) for k, v in columns.items()}
+        data.update(final_observations=np.stack(final_obs).astype(np.float32), episode_returns=np.array(ep_returns, np.float32),
+                    episode_lengths=np.array(ep_lengths, np.int64), episode_agents=np.array(ep_agent, np.int16))
+        metadata = {
+            "domain": domain, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names),
+            "brax_version": brax.__version__, "jax_version": jax.__version__, "backend": args.backend,
+            "sac": {k: getattr(args, k) for k in ("learning_rate", "gamma", "tau", "batch_size", "hidden_size", "buffer_size", "updates_per_step", "learning_starts", "num_envs")},
+            "seeds": [args.seed + i for i in range(A)], "steps_per_agent": iterations * E, "keep_fraction": args.keep_fraction,
+            "episode_length": args.episode_length, "wall_time_s": round(time.time() - t_start, 1), "train_time_s": round(train_time, 1),
+            "command": " ".join(["python"] + sys.argv), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "num_transitions": int(len(data["rewards"])), "num_episodes": len(ep_returns), "dataset_mean_return": float(np.mean(ep_returns)),
+            "expert_return": float(expert.mean()), "expert_return_per_agent": expert.mean(1).tolist(),
+            "random_return": float(random_ret.mean()), "num_eval_rollouts": n, "learning_curve": curve,
+        }
+        path = os.path.join(args.output_dir, f"{domain}.npz")
+        tmp = path + ".tmp"
+        with open(tmp, "wb") as f:  # write then rename: an interrupted run leaves no half-written dataset
+            np.savez_compressed(f, metadata=np.array(json.dumps(metadata)), **data)
+        os.replace(tmp, path)
+        summary[domain] = {k: metadata[k] for k in ("num_transitions", "num_episodes", "dataset_mean_return", "expert_return", "random_return", "wall_time_s")}
+        wandb.summary.update({f"{domain}/{k}": v for k, v in summary[domain].items()})
+        print(f"{domain}: {json.dumps(summary[domain])} -> {path}")
+
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    wandb.finish()

@@ -1,0 +1,50 @@
+"""Shared fixtures: small synthetic datasets in collect_sac.py's format, written by the tests."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import common
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def write_synthetic_dataset(folder, domain, episodes=6, length=60, seed=0):
+    """Smooth trajectories with real structure: obs follow a damped linear system driven by the actions."""
+    spec = common.DOMAINS[domain]
+    rng = np.random.default_rng(seed + spec.index)
+    mix = rng.normal(scale=0.3, size=(spec.act_dim, spec.obs_dim))
+    obs, act, starts, final = [], [], [], []
+    for _ in range(episodes):
+        s = rng.normal(size=spec.obs_dim)
+        for t in range(length):
+            a = np.tanh(0.5 * s[: spec.act_dim] + 0.1 * rng.normal(size=spec.act_dim))
+            obs.append(s), act.append(a), starts.append(t == 0)
+            s = 0.9 * s + a @ mix + 0.05 * rng.normal(size=spec.obs_dim)
+        final.append(s)
+    n = episodes * length
+    ends = np.zeros(n, bool)
+    ends[length - 1 :: length] = True
+    meta = {"domain": domain, "expert_return": 100.0, "random_return": 0.0, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names)}
+    np.savez(os.path.join(folder, f"{domain}.npz"), metadata=np.array(json.dumps(meta)), observations=np.array(obs, np.float32),
+             actions=np.array(act, np.float32), rewards=np.ones(n, np.float32), terminals=np.zeros(n, bool), timeouts=ends,
+             episode_starts=np.array(starts), final_observations=np.array(final, np.float32),
+             episode_returns=np.full(episodes, float(length), np.float32), episode_lengths=np.full(episodes, length),
+             episode_agents=np.zeros(episodes, np.int16))
+
+
+@pytest.fixture(scope="session")
+def synthetic_data(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("data")
+    for domain in common.DOMAINS:
+        write_synthetic_dataset(str(folder), domain)
+    return folder
+
+
+def run_script(script, *argv, cwd, env=None, timeout=600):
+    full_env = dict(os.environ, WANDB_MODE="disabled", **(env or {}))
+    return subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env)

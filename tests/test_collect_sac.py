@@ -1,0 +1,101 @@
+"""collect_sac.py: the latest-20% selection, episode splitting, a tiny real run, and bad input."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from collect_sac import select_latest, split_episodes
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_script(*argv, cwd=ROOT):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, capture_output=True, text=True, timeout=900)
+
+
+def test_select_latest_keeps_the_newest_episodes_covering_the_fraction():
+    # a synthetic history of 10 episodes of growing length, ending at times 10, 20, ..., 100
+    ends = np.arange(10, 101, 10)
+    lengths = np.arange(1, 11) * 10  # 10 .. 100 steps, 550 in all
+    keep = select_latest(ends, lengths, total_transitions=600, keep_fraction=0.2)  # 120 steps wanted
+    assert keep.tolist() == [8, 9]  # 100 steps is not enough, 190 is the first count that reaches 120
+    assert lengths[keep].sum() >= 0.2 * 600 and lengths[keep[1:]].sum() < 0.2 * 600
+    # the order of the input does not matter, only the end times
+    perm = np.random.default_rng(0).permutation(10)
+    assert sorted(perm[select_latest(ends[perm], lengths[perm], 600, 0.2)].tolist()) == [8, 9]
+    # everything is kept when the fraction asks for more than exists
+    assert select_latest(ends, lengths, 600, 1.0).tolist() == list(range(10))
+
+
+def test_split_episodes():
+    dones = np.array([0, 0, 1, 0, 1, 0, 0], bool)
+    # history from time 0: both finished episodes are complete, the unfinished tail is dropped
+    assert split_episodes(dones, t0=0) == [(0, 3, 2), (3, 5, 4)]
+    # history starting later: the first episode began before the buffer, so it is incomplete
+    assert split_episodes(dones, t0=100) == [(3, 5, 104)]
+    assert split_episodes(np.zeros(5, bool), t0=0) == []
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sac")
+    argv = ["--domains", "hopper", "--num-agents", "2", "--total-timesteps", "1600", "--num-envs", "8", "--learning-starts", "400",
+            "--episode-length", "100", "--chunk-steps", "50", "--num-eval-envs", "4", "--output-dir", str(out), "--wandb-mode", "disabled"]
+    proc = run_script(*argv, cwd=str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc
+
+
+def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
+    out, _ = tiny_dataset
+    d = np.load(out / "hopper.npz")
+    meta = json.loads(str(d["metadata"]))
+    for key in ("brax_version", "backend", "sac", "seeds", "steps_per_agent", "wall_time_s", "command", "obs_names", "act_names",
+                "expert_return", "random_return", "learning_curve", "num_transitions", "num_episodes", "dataset_mean_return"):
+        assert key in meta, key
+    assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 1600 and meta["backend"] == "positional"
+    assert len(meta["obs_names"]) == 11 and len(meta["act_names"]) == 3
+    n = len(d["rewards"])
+    assert n == meta["num_transitions"] and d["observations"].shape == (n, 11) and d["actions"].shape == (n, 3)
+    for k in ("observations", "actions", "rewards", "final_observations", "episode_returns"):
+        assert np.isfinite(d[k]).all(), k
+    assert np.abs(d["actions"]).max() <= 1.0
+    # episode boundaries: every episode starts once and ends once, by termination or by the time limit
+    starts = np.flatnonzero(d["episode_starts"])
+    ends = np.flatnonzero(d["terminals"] | d["timeouts"])
+    assert starts[0] == 0 and len(starts) == len(ends) == meta["num_episodes"] == len(d["episode_lengths"])
+    np.testing.assert_array_equal(ends + 1, np.append(starts[1:], n))
+    np.testing.assert_array_equal(np.diff(np.append(starts, n)), d["episode_lengths"])
+    assert not (d["terminals"] & d["timeouts"]).any() and (d["episode_lengths"] <= 100).all()
+    assert (d["episode_lengths"][d["timeouts"][ends]] == 100).all()  # a timeout is the 100-step time limit
+    np.testing.assert_allclose(np.add.reduceat(d["rewards"], starts), d["episode_returns"], rtol=1e-5)
+    # each agent keeps at least keep_fraction of its 1600 transitions
+    for a in (0, 1):
+        assert d["episode_lengths"][d["episode_agents"] == a].sum() >= 0.2 * 1600
+
+
+def test_existing_output_is_refused(tiny_dataset):
+    out, _ = tiny_dataset
+    before = (out / "hopper.npz").read_bytes()
+    proc = run_script("--domains", "hopper", "--output-dir", str(out), "--wandb-mode", "disabled", cwd=str(out))
+    assert proc.returncode != 0 and "exists; pass --overwrite" in proc.stderr
+    assert (out / "hopper.npz").read_bytes() == before
+    assert not list(out.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--domains", "humanoid"], "unknown domain"),
+    (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+    (["--num-envs", "-2"], "--num-envs must be positive"),
+    (["--keep-fraction", "1.5"], "--keep-fraction must be in (0, 1]"),
+    (["--backend", "pbd"], "unknown --backend"),
+])
+def test_bad_input_is_one_line_and_non_zero(tmp_path, argv, message):
+    proc = run_script(*argv, "--output-dir", str(tmp_path), "--wandb-mode", "disabled", cwd=str(tmp_path))
+    assert proc.returncode != 0
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert not list(tmp_path.glob("*.npz"))
