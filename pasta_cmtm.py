@@ -64,7 +64,7 @@ class Args:
     """gradient norm clip"""
     batch_size: int = 64
     """windows per step, across all processes (paper: 4096)"""
-    epochs: float = 3.0
+    epochs: float = 1.0
     """passes over the training tokens (paper: 3)"""
 
     # bookkeeping
@@ -297,15 +297,15 @@ if __name__ == "__main__":
                 pbar.update(1)
                 pbar.set_postfix(loss=f"{loss.item():.3f}")
             if master and (step % args.eval_interval == 0 or step == total_steps):
+                tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
                 val_loss, val_acc, marginal_ce = evaluate()
-                tps = tokens_since / (time.time() - t_last)
-                t_last, tokens_since = time.time(), 0
                 record = {"step": step, "epoch": step * args.batch_size * args.context_len / train_tokens, "train/loss": loss.item(),
                           "val/loss": val_loss, "val/accuracy": val_acc, "val/marginal_ce": marginal_ce, "lr": lr, "tokens_per_second": tps}
                 wandb.log(record, step=step)
                 with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                     f.write(json.dumps(record) + "\n")
                 pbar.write(f"step {step}: train {loss.item():.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
+                t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):
                 save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
     except KeyboardInterrupt:

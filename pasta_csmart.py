@@ -1,9 +1,10 @@
 """C-SMART pre-training (PASTA): component-level tokens, SMART's three objectives, bidirectional attention.
 
-The loss is the sum of three masked predictions, each masking a random fraction of a modality's
+The loss is the mean of three masked predictions, each masking a random fraction of a modality's
 components instead of the whole modality: forward dynamics (components of the last state), inverse
 dynamics (components of the action before it, the states around it visible) and random masked hindsight
-control (components of up to k actions and k' states, with SMART's curriculum growing k and k').
+control (components of up to k actions and k' states, with SMART's curriculum growing k and k'). Each
+window of a batch serves one of the three, so a step costs what the other objectives' steps cost.
 
     python pasta_csmart.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_csmart.py --domains all
@@ -63,7 +64,7 @@ class Args:
     """gradient norm clip"""
     batch_size: int = 64
     """windows per step, across all processes (paper: 4096)"""
-    epochs: float = 3.0
+    epochs: float = 1.0
     """passes over the training tokens (paper: 3)"""
 
     # bookkeeping
@@ -190,16 +191,20 @@ def smart_masks(batch, progress, tokenizer, gen):
 
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
+    # each window serves one of the three terms (rows b, b+3, ... the same one), so a step costs one pass
+    term = torch.arange(len(batch["tokens"])) % 3
+    patterns = smart_masks(batch, progress, tokenizer, gen)
+    masked = torch.stack([m for m, _ in patterns])[term, torch.arange(len(term))]  # (B, T): the row's own pattern
+    inputs = torch.where(masked, tokenizer.mask_token, batch["tokens"])
     device = next(model.parameters()).device
-    domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(batch["tokens"])
+    hidden = model(inputs.to(device), batch["components"].to(device), batch["valid"].to(device), causal=False)  # (B, T, D)
+    domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
     terms = []
-    for masked, predicted in smart_masks(batch, progress, tokenizer, gen):
-        inputs = torch.where(masked, tokenizer.mask_token, batch["tokens"])
-        hidden = model(inputs.to(device), batch["components"].to(device), batch["valid"].to(device), causal=False)  # (B, T, D)
+    for i, (_, predicted) in enumerate(patterns):
+        predicted = predicted & (term == i)[:, None]
         terms.append((head(hidden[predicted.to(device)]), batch["tokens"][predicted].to(device), batch["components"][predicted], domain[predicted]))
     return terms
-
 
 # ---------------------------------------------------------------------------------------------- training
 
@@ -325,15 +330,15 @@ if __name__ == "__main__":
                 pbar.update(1)
                 pbar.set_postfix(loss=f"{loss.item():.3f}")
             if master and (step % args.eval_interval == 0 or step == total_steps):
+                tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
                 val_loss, val_acc, marginal_ce = evaluate()
-                tps = tokens_since / (time.time() - t_last)
-                t_last, tokens_since = time.time(), 0
                 record = {"step": step, "epoch": step * args.batch_size * args.context_len / train_tokens, "train/loss": loss.item(),
                           "val/loss": val_loss, "val/accuracy": val_acc, "val/marginal_ce": marginal_ce, "lr": lr, "tokens_per_second": tps}
                 wandb.log(record, step=step)
                 with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                     f.write(json.dumps(record) + "\n")
                 pbar.write(f"step {step}: train {loss.item():.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
+                t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):
                 save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
     except KeyboardInterrupt:
