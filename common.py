@@ -201,6 +201,48 @@ def cut_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokenizer, 
     }
 
 
+def matching_steps(domain: str, context_len: int = 128) -> int:
+    """Steps before s_t that a component-level window of `context_len` tokens reaches into (the first
+    possibly cut): hopper 9, halfcheetah 5, walker2d 5, ant 3 at 128. The modality-level default."""
+    spec = DOMAINS[domain]
+    return max(0, math.ceil((context_len - 1 - spec.obs_dim) / spec.step_len))
+
+
+def cut_step_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokenizer, num_steps: int, pad_steps: int = None):
+    """Modality-level windows: the steps t - num_steps .. t of each end t, one token per state and action.
+
+    The sequence is `[ENV, s_{t-n}, a_{t-n}, ..., a_{t-1}, s_t, PAD ...]` (state i at position 2i + 1,
+    action i at 2i + 2), never crossing the episode start, right-padded. Returns the same keys as
+    `cut_windows` over the sequence (`tokens` holds ENV then PAD; `components` is 1 for a state token,
+    2 for an action token, 0 for ENV / PAD) plus `steps`: (B, P + 1, MAX_STEP_LEN) step tokens, oldest
+    first, PAD beyond the domain's components, beyond the window, and on the action a_t, which is not
+    part of the window. P = `pad_steps` (default `num_steps`) sets the shapes, so domains can be batched.
+    """
+    spec = DOMAINS[domain]
+    P = num_steps if pad_steps is None else pad_steps
+    tokens = torch.as_tensor(tokens)
+    device = tokens.device
+    ends = torch.as_tensor(ends, device=device).long()
+    first = torch.as_tensor(episode_start, device=device).long()[ends]
+    count = torch.minimum(ends - first, torch.tensor(num_steps, device=device)) + 1  # real steps per window
+    col = torch.arange(P + 1, device=device)
+    real = col[None] < count[:, None]  # (B, P + 1), right-padded
+    rows = torch.where(real, ends[:, None] - count[:, None] + 1 + col, 0)
+    steps = torch.where(real[..., None], tokens[rows], tokenizer.pad_token)  # (B, P + 1, K + L)
+    steps[torch.arange(len(ends), device=device), count - 1, spec.obs_dim :] = tokenizer.pad_token  # hide a_t
+    steps = F.pad(steps, (0, MAX_STEP_LEN - spec.step_len), value=tokenizer.pad_token)
+    T = 2 * (P + 1)
+    pos = torch.arange(T, device=device)[None]
+    length = 2 * count
+    valid = pos < length[:, None]
+    kinds = torch.where(pos == 0, KIND_ENV, torch.where(pos % 2 == 1, KIND_STATE, KIND_ACTION))
+    kinds = torch.where(valid, kinds, KIND_PAD)
+    seq = torch.full((len(ends), T), tokenizer.pad_token, dtype=torch.long, device=device)
+    seq[:, 0] = tokenizer.env_token(domain)
+    components = torch.where(kinds == KIND_STATE, 1, torch.where(kinds == KIND_ACTION, 2, 0))
+    return {"tokens": seq, "components": components, "kinds": kinds, "valid": valid, "length": length, "steps": steps}
+
+
 # ----------------------------------------------------------------------------------------------------
 # Transformer (nanoGPT-like: pre-LN blocks, SDPA attention, GELU MLP), plus rotary positions.
 
@@ -223,6 +265,7 @@ class TransformerConfig:
     num_components: int = MAX_STEP_LEN + 1  # component index 0 is ENV / PAD
     dropout: float = 0.0
     rope_base: float = 10000.0
+    modality_head_dim: int = 64  # ModalityTransformer only: features per component before the bin layer
 
 
 def rotary(x, base: float):
@@ -320,3 +363,74 @@ class Transformer(nn.Module):
 
     def logits(self, hidden):
         return self.head(hidden)  # (B, T, num_bins)
+
+
+class ModalityTransformer(nn.Module):
+    """Modality-level model (the MTM and SMART baselines): one token per state and one per action.
+
+    Per-domain linear encoders lift a state's (an action's) components, as the mu-law values of their bin
+    centres (exactly the information the component tokens carry), into the model width; a learned MASK
+    embedding replaces masked modality tokens; the same `Transformer` core runs on these embeddings. Per-
+    domain heads map a token's hidden state to `modality_head_dim` features per component, and one shared
+    layer classifies them into value bins, so losses and errors compare with the component level.
+    """
+
+    def __init__(self, cfg: TransformerConfig, domains):
+        super().__init__()
+        self.cfg, self.domains = cfg, list(domains)
+        D, H = cfg.n_embd, cfg.modality_head_dim
+        self.core = Transformer(cfg)
+        self.mask_emb = nn.Parameter(0.02 * torch.randn(D))
+        dims = {f"{d}_{kind}": n for d in self.domains for kind, n in (("state", DOMAINS[d].obs_dim), ("action", DOMAINS[d].act_dim))}
+        self.encoders = nn.ModuleDict({k: nn.Linear(n, D) for k, n in dims.items()})
+        self.heads = nn.ModuleDict({k: nn.Linear(D, n * H) for k, n in dims.items()})
+        self.bin_head = nn.Linear(H, cfg.num_bins)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def _domain_rows(self, batch):
+        domain = batch["tokens"][:, 0] - self.cfg.num_bins - 1
+        for name in self.domains:
+            rows = domain == DOMAINS[name].index
+            if bool(rows.any()):
+                yield name, rows
+
+    def forward(self, batch, masked=None, causal: bool = False, predict=None):
+        """batch from `cut_step_windows`; masked (B, T): modality tokens replaced by MASK. -> (B, T, D).
+
+        With `predict`, a list of (B, T) masks, also returns `component_logits` for each, computed inside
+        forward so that DistributedDataParallel sees every parameter it uses.
+        """
+        steps = batch["steps"]
+        values = (steps.float() + 0.5) * (2.0 / self.cfg.num_bins) - 1.0  # bin centres in mu-law space
+        x = self.core.tok_emb(batch["tokens"]).clone()  # ENV at position 0; the rest is filled in below
+        for name, rows in self._domain_rows(batch):
+            K, L = DOMAINS[name].obs_dim, DOMAINS[name].act_dim
+            sub = x[rows]
+            sub[:, 1::2] = self.encoders[f"{name}_state"](values[rows, :, :K])  # (b, P + 1, D)
+            sub[:, 2::2] = self.encoders[f"{name}_action"](values[rows, :-1, K : K + L])  # (b, P, D)
+            x[rows] = sub
+        if masked is not None:
+            x = torch.where(masked[..., None], self.mask_emb.to(x.dtype), x)
+        hidden = self.core(embeddings=x, components=batch["components"], valid=batch["valid"], causal=causal)
+        return hidden if predict is None else (hidden, [self.component_logits(hidden, batch, p) for p in predict])
+
+    def component_logits(self, hidden, batch, predicted):
+        """Bin logits of every component of the modality tokens marked in `predicted` (B, T).
+
+        Returns (logits (M, num_bins), targets (M,), components (M,), domains (M,)), with components
+        numbered as at the component level (state 1..K, action K+1..K+L).
+        """
+        out = []
+        for name, rows in self._domain_rows(batch):
+            spec = DOMAINS[name]
+            h, steps, pred = hidden[rows], batch["steps"][rows], predicted[rows]
+            for kind, first, dim, slots in (("state", 0, spec.obs_dim, slice(1, None, 2)), ("action", spec.obs_dim, spec.act_dim, slice(2, None, 2))):
+                sel = pred[:, slots]  # (b, slots)
+                feats = self.heads[f"{name}_{kind}"](h[:, slots][sel]).view(-1, dim, self.cfg.modality_head_dim)
+                logits = self.bin_head(F.gelu(feats))  # (m, dim, bins)
+                targets = steps[:, : sel.shape[1], first : first + dim][sel]  # (m, dim)
+                comps = (first + 1 + torch.arange(dim, device=targets.device)).expand_as(targets)
+                out.append((logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), comps.reshape(-1), torch.full_like(targets.reshape(-1), spec.index)))
+        return tuple(torch.cat(parts) for parts in zip(*out))

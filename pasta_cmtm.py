@@ -123,7 +123,7 @@ def load_datasets(args: Args, tokenizer: common.Tokenizer):
     return data
 
 
-def sample_batch(data, split: str, batch_size: int, tokenizer, context_len: int, gen: torch.Generator):
+def sample_batch(data, split: str, batch_size: int, tokenizer, args: Args, gen: torch.Generator):
     """Windows ending at uniformly drawn steps of `split`, all domains pooled (batches mix domains)."""
     sizes = torch.tensor([len(d[f"{split}_ends"]) for d in data.values()])
     idx = torch.randint(int(sizes.sum()), (batch_size,), generator=gen)
@@ -132,7 +132,7 @@ def sample_batch(data, split: str, batch_size: int, tokenizer, context_len: int,
     for i, (name, d) in enumerate(data.items()):
         local = idx[(idx >= offsets[i]) & (idx < offsets[i] + sizes[i])] - offsets[i]
         if len(local):
-            parts.append(common.cut_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer, context_len))
+            parts.append(common.cut_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer, args.context_len))
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -234,13 +234,14 @@ if __name__ == "__main__":
     if args.compile:
         model = torch.compile(model)
     if ddp:
-        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.startswith("cuda") else None)
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.startswith("cuda") else None,
+                                                          find_unused_parameters=TOKENIZATION == "modality")  # absent domains
 
     train_tokens = sum(len(d["train_ends"]) * common.DOMAINS[n].step_len for n, d in data.items())
     total_steps = max(1, math.ceil(args.epochs * train_tokens / (args.batch_size * args.context_len)))
     local_batch = args.batch_size // world
     val_gen = torch.Generator().manual_seed(12345)  # the same validation windows and masks at every pass
-    val_batches = [sample_batch(data, "val", local_batch, tokenizer, args.context_len, val_gen) for _ in range(args.eval_batches)]
+    val_batches = [sample_batch(data, "val", local_batch, tokenizer, args, val_gen) for _ in range(args.eval_batches)]
     val_masks_seed = 54321
     marginal = marginal_log_probs(data, tokenizer)
 
@@ -253,7 +254,7 @@ if __name__ == "__main__":
                 for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
-                    base -= marginal[doms, comps, targets.cpu()].sum().item()
+                    base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
                     count += len(targets)
         raw_model.train()
         return loss / max(count, 1), correct / max(count, 1), base / max(count, 1)
@@ -283,7 +284,7 @@ if __name__ == "__main__":
             lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            batch = sample_batch(data, "train", local_batch, tokenizer, args.context_len, gen)
+            batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
                 loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)

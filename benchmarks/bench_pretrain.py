@@ -63,7 +63,7 @@ for name in cli.scripts.split(","):
     gen = torch.Generator().manual_seed(0)
 
     def real_step():
-        batch = module.sample_batch(data, "train", args.batch_size, tokenizer, args.context_len, gen)
+        batch = module.sample_batch(data, "train", args.batch_size, tokenizer, args, gen)
         with torch.autocast("cuda", torch.bfloat16, enabled=device == "cuda"):
             terms = module.objective(model, batch, 0.5, tokenizer, args, gen)
             loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
@@ -73,7 +73,7 @@ for name in cli.scripts.split(","):
         opt.step()
         return int(batch["valid"].sum())
 
-    fixed = {k: v.to(device) for k, v in module.sample_batch(data, "train", args.batch_size, tokenizer, args.context_len, gen).items()}
+    fixed = {k: v.to(device) for k, v in module.sample_batch(data, "train", args.batch_size, tokenizer, args, gen).items()}
 
     def bare_step():
         with torch.autocast("cuda", torch.bfloat16, enabled=device == "cuda"):

@@ -1,0 +1,323 @@
+"""MTM pre-training, the modality-level baseline (PASTA): one token per state and per action, MTM's masking.
+
+Whole modality tokens are masked at random with a ratio drawn per window in [0, 0.6], plus MTM's
+autoregressive mask: from a random token of the window on, that token's modality and everything after
+it is masked. The model predicts every component of every masked token (cross-entropy over 1024 bins).
+
+    python pasta_mtm.py --domains all
+    torchrun --standalone --nproc_per_node 2 pasta_mtm.py --domains all
+"""
+
+import json
+import math
+import os
+import sys
+import time
+import uuid
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+
+import common
+
+OBJECTIVE, TOKENIZATION = "mtm", "modality"
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the model, the batches and the masks"""
+    domains: str = "all"
+    """one domain, a comma-separated list, or `all`: one model is trained on all of them"""
+    data_dir: str = "data/demo"
+    """folder of the `<domain>.npz` datasets written by collect_sac.py"""
+    val_fraction: float = 0.1
+    """share of each domain's episodes held out for validation (the split is fixed, independent of --seed)"""
+
+    # model (paper: 10 layers, 8 heads, width 256, context 128)
+    n_layer: int = 4
+    """transformer blocks (paper: 10)"""
+    n_head: int = 8
+    """attention heads (paper: 8)"""
+    n_embd: int = 128
+    """embedding width (paper: 256)"""
+    context_len: int = 128
+    """tokens per window (paper: 128)"""
+    context_steps: int = 0
+    """steps before s_t in a window; 0: those a component-level window of context_len tokens reaches into (hopper 9, halfcheetah 5, walker2d 5, ant 3)"""
+
+    # objective
+    max_mask_ratio: float = 0.6
+    """random masking ratio drawn per window in [0, max_mask_ratio] (paper: 0.6)"""
+
+    # optimisation
+    learning_rate: float = 3e-4
+    """peak AdamW learning rate (paper: 3e-4)"""
+    weight_decay: float = 0.1
+    """AdamW weight decay on matrices"""
+    warmup_steps: int = 100
+    """linear warm-up before the cosine decay to 10% of the peak"""
+    grad_clip: float = 1.0
+    """gradient norm clip"""
+    batch_size: int = 64
+    """windows per step, across all processes (paper: 4096)"""
+    epochs: float = 1.0
+    """passes over the training tokens (paper: 3)"""
+
+    # bookkeeping
+    eval_interval: int = 100
+    """steps between validation passes"""
+    eval_batches: int = 8
+    """validation batches (fixed windows and masks, the same for every pass)"""
+    save_interval: int = 500
+    """steps between checkpoints (one is always written at the end)"""
+    resume: str | None = None
+    """checkpoint to continue from"""
+    compile: bool = False
+    """torch.compile the model"""
+    wandb_mode: str = "offline"
+    """wandb mode: online, offline or disabled"""
+    wandb_project: str = "pasta"
+    """wandb project"""
+    wandb_entity: str | None = None
+    """wandb entity (team)"""
+
+
+def load_datasets(args: Args, tokenizer: common.Tokenizer):
+    """Each domain's dataset as step tokens, episode starts and train/validation window ends."""
+    try:
+        domains = common.resolve_domains(args.domains)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    data = {}
+    for name in domains:
+        spec, path = common.DOMAINS[name], os.path.join(args.data_dir, f"{name}.npz")
+        if not os.path.exists(path):
+            raise SystemExit(f"error: dataset {path} not found; write it with `python collect_sac.py --domains {name} --output-dir {args.data_dir}`")
+        try:
+            with np.load(path) as f:
+                obs, act, starts = f["observations"], f["actions"], f["episode_starts"]
+        except Exception as e:
+            raise SystemExit(f"error: cannot read dataset {path}: {type(e).__name__}: {e}")
+        if obs.ndim != 2 or obs.shape[1] != spec.obs_dim or act.shape != (len(obs), spec.act_dim) or starts.shape != (len(obs),):
+            raise SystemExit(f"error: {path}: observations {obs.shape} / actions {act.shape} do not match {name} ({spec.obs_dim} / {spec.act_dim})")
+        if len(obs) == 0 or not starts[0]:
+            raise SystemExit(f"error: {path}: empty, or the first step does not start an episode")
+        try:
+            tokens = common.step_tokens(tokenizer, obs, act)
+        except ValueError as e:
+            raise SystemExit(f"error: {path}: {e}")
+        episode = np.cumsum(starts) - 1  # episode id of each step
+        first = np.flatnonzero(starts)
+        n_val = max(1, int(round(args.val_fraction * len(first))))
+        if len(first) < 2:
+            raise SystemExit(f"error: {path}: needs at least 2 episodes for a train/validation split")
+        val_episodes = np.sort(np.random.default_rng(0).permutation(len(first))[:n_val])
+        is_val = np.isin(episode, val_episodes)
+        data[name] = dict(tokens=torch.from_numpy(tokens), episode_start=torch.from_numpy(first[episode]),
+                          train_ends=torch.from_numpy(np.flatnonzero(~is_val)), val_ends=torch.from_numpy(np.flatnonzero(is_val)),
+                          val_episodes=val_episodes.tolist())
+    return data
+
+
+def sample_batch(data, split: str, batch_size: int, tokenizer, args: Args, gen: torch.Generator):
+    """Windows ending at uniformly drawn steps of `split`, all domains pooled (batches mix domains)."""
+    sizes = torch.tensor([len(d[f"{split}_ends"]) for d in data.values()])
+    idx = torch.randint(int(sizes.sum()), (batch_size,), generator=gen)
+    offsets = torch.cumsum(sizes, 0) - sizes
+    steps = {name: args.context_steps or common.matching_steps(name, args.context_len) for name in data}
+    parts = []
+    for i, (name, d) in enumerate(data.items()):
+        local = idx[(idx >= offsets[i]) & (idx < offsets[i] + sizes[i])] - offsets[i]
+        if len(local):
+            parts.append(common.cut_step_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer,
+                                                 steps[name], max(steps.values())))
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def marginal_log_probs(data, tokenizer):
+    """(domains, components, bins) log-frequencies of each component's bins in the training split."""
+    table = torch.full((len(common.DOMAINS), common.MAX_STEP_LEN + 1, tokenizer.num_bins), 1.0)  # add-one smoothing
+    for name, d in data.items():
+        rows = d["tokens"][d["train_ends"]]  # (N, K + L)
+        for c in range(rows.shape[1]):
+            table[common.DOMAINS[name].index, c + 1] += torch.bincount(rows[:, c], minlength=tokenizer.num_bins).float()
+    return table.log() - table.sum(-1, keepdim=True).log()
+
+
+# ---------------------------------------------------------------------------------------------- objective
+
+
+def mtm_masks(batch, tokenizer, args, gen):
+    """Masked modality tokens: random ones at a per-window ratio, plus everything from a random token on."""
+    kinds, length = batch["kinds"], batch["length"]
+    B, T = kinds.shape
+    candidates = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # never ENV or PAD
+    ratio = torch.rand(B, 1, generator=gen) * args.max_mask_ratio
+    masked = candidates & (torch.rand(B, T, generator=gen) < ratio)
+    start = 1 + (torch.rand(B, generator=gen) * (length - 1)).long()  # a token of the window, 1 .. length - 1
+    masked |= candidates & (torch.arange(T) >= start[:, None])
+    return masked
+
+
+def objective(model, batch, progress, tokenizer, args, gen):
+    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
+    masked = mtm_masks(batch, tokenizer, args, gen)
+    device = next(model.parameters()).device
+    on_device = {k: v.to(device) for k, v in batch.items()}
+    hidden, terms = model(on_device, masked.to(device), causal=False, predict=[masked.to(device)])  # hidden (B, T, D)
+    return terms
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
+    ckpt = {
+        "model": model.state_dict(), "model_config": asdict(cfg), "tokenizer": asdict(tokenizer),
+        "domains": {name: asdict(common.DOMAINS[name]) for name in data}, "val_episodes": {name: d["val_episodes"] for name, d in data.items()},
+        "objective": OBJECTIVE, "tokenization": TOKENIZATION, "args": asdict(args), "step": step,
+        "optimizer": optimizer.state_dict(), "wandb_id": wandb_id,
+    }
+    torch.save(ckpt, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic: an interrupted save leaves the previous checkpoint
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    ddp = int(os.environ.get("RANK", -1)) != -1
+    if ddp:
+        torch.distributed.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+        rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+        device = f"cuda:{int(os.environ['LOCAL_RANK'])}" if torch.cuda.is_available() else "cpu"
+    else:
+        rank, world, device = 0, 1, "cuda" if torch.cuda.is_available() else "cpu"
+    master = rank == 0
+    if device.startswith("cuda"):
+        torch.cuda.set_device(device)
+    if args.batch_size % world:
+        raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
+    torch.manual_seed(args.seed)
+    gen = torch.Generator().manual_seed(args.seed + 1000 * rank)  # batches and masks, per process
+
+    tokenizer = common.Tokenizer()
+    data = load_datasets(args, tokenizer)
+    cfg = common.TransformerConfig(n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd, context_len=args.context_len)
+    model = common.ModalityTransformer(cfg, list(data)).to(device)
+    decay = [p for p in model.parameters() if p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                                  lr=args.learning_rate, betas=(0.9, 0.95), fused=device.startswith("cuda"))
+    step, wandb_id = 0, None
+    if args.resume:
+        try:
+            ckpt = torch.load(args.resume, map_location=device, weights_only=False)
+        except Exception as e:
+            raise SystemExit(f"error: cannot read checkpoint {args.resume}: {type(e).__name__}: {e}")
+        mismatch = [k for k, mine in (("objective", OBJECTIVE), ("tokenization", TOKENIZATION), ("model_config", asdict(cfg)),
+                                      ("domains", {n: asdict(common.DOMAINS[n]) for n in data})) if ckpt.get(k) != mine]
+        if mismatch:
+            raise SystemExit(f"error: checkpoint {args.resume} is incompatible with this run ({', '.join(mismatch)} differ)")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, wandb_id = ckpt["step"], ckpt["wandb_id"]
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+        run_name = os.path.basename(run_dir)
+    else:
+        run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join("runs", run_name)
+    raw_model = model
+    if args.compile:
+        model = torch.compile(model)
+    if ddp:
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.startswith("cuda") else None,
+                                                          find_unused_parameters=TOKENIZATION == "modality")  # absent domains
+
+    train_tokens = sum(len(d["train_ends"]) * common.DOMAINS[n].step_len for n, d in data.items())
+    total_steps = max(1, math.ceil(args.epochs * train_tokens / (args.batch_size * args.context_len)))
+    local_batch = args.batch_size // world
+    val_gen = torch.Generator().manual_seed(12345)  # the same validation windows and masks at every pass
+    val_batches = [sample_batch(data, "val", local_batch, tokenizer, args, val_gen) for _ in range(args.eval_batches)]
+    val_masks_seed = 54321
+    marginal = marginal_log_probs(data, tokenizer)
+
+    def evaluate():
+        raw_model.eval()
+        g = torch.Generator().manual_seed(val_masks_seed)
+        loss = correct = count = base = 0.0
+        with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
+            for batch in val_batches:
+                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                    loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
+                    correct += (logits.argmax(-1) == targets).sum().item()
+                    base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
+                    count += len(targets)
+        raw_model.train()
+        return loss / max(count, 1), correct / max(count, 1), base / max(count, 1)
+
+    if master:
+        os.makedirs(run_dir, exist_ok=True)
+        import wandb
+
+        wandb_id = wandb_id or uuid.uuid4().hex[:12]
+        wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, id=wandb_id,
+                   resume="allow", config=asdict(args), dir=run_dir)
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump({"args": asdict(args), "command": " ".join(sys.argv), "objective": OBJECTIVE, "tokenization": TOKENIZATION,
+                       "parameters": raw_model.num_parameters(), "total_steps": total_steps, "world_size": world}, f, indent=2)
+        val_loss, val_acc, marginal_ce = evaluate()
+        wandb.summary["val/marginal_ce"] = marginal_ce
+        print(f"{run_name}: {raw_model.num_parameters():,} parameters, {train_tokens:,} training tokens, {total_steps} steps; "
+              f"marginal baseline validation CE {marginal_ce:.4f}")
+    from tqdm import tqdm
+
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    pbar = tqdm(total=total_steps, initial=step, desc=OBJECTIVE, disable=not master)
+    t_last, tokens_since = time.time(), 0
+    try:
+        while step < total_steps:
+            lr = args.learning_rate * min(1.0, (step + 1) / args.warmup_steps)
+            lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
+            with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
+                terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
+                loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            step += 1
+            tokens_since += int(batch["valid"].sum()) * world
+            if master:
+                pbar.update(1)
+                pbar.set_postfix(loss=f"{loss.item():.3f}")
+            if master and (step % args.eval_interval == 0 or step == total_steps):
+                tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
+                val_loss, val_acc, marginal_ce = evaluate()
+                record = {"step": step, "epoch": step * args.batch_size * args.context_len / train_tokens, "train/loss": loss.item(),
+                          "val/loss": val_loss, "val/accuracy": val_acc, "val/marginal_ce": marginal_ce, "lr": lr, "tokens_per_second": tps}
+                wandb.log(record, step=step)
+                with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
+                    f.write(json.dumps(record) + "\n")
+                pbar.write(f"step {step}: train {loss.item():.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
+                t_last, tokens_since = time.time(), 0
+            if master and (step % args.save_interval == 0 or step == total_steps):
+                save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
+    except KeyboardInterrupt:
+        if master:
+            save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
+            print(f"\ninterrupted at step {step}; continue with --resume {ckpt_path}")
+        sys.exit(130)
+    if master:
+        wandb.summary.update({"val/loss": val_loss, "val/accuracy": val_acc, "step": step})
+        wandb.finish()
+        print(f"done: {ckpt_path}")
+    if ddp:
+        torch.distributed.destroy_process_group()
