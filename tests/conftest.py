@@ -46,5 +46,5 @@ def synthetic_data(tmp_path_factory):
 
 
 def run_script(script, *argv, cwd, env=None, timeout=600):
-    full_env = dict(os.environ, WANDB_MODE="disabled", **(env or {}))
+    full_env = dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {}))
     return subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env)
