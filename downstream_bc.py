@@ -1,0 +1,333 @@
+"""Downstream imitation learning (PASTA): behaviour cloning on a pre-trained representation, scored in Brax.
+
+The policy is a small head (one hidden layer of 512, GELU) on T(s_t), the embedding of the last observed
+token of a window that ends on s_t, tokenised exactly as in pre-training. `--finetune` keeps the
+transformer frozen (probe), trains its last block only (last-layer) or everything (full); `--baseline
+mlp` trains an MLP on raw normalised observations and `--baseline scratch` the same transformer from
+random weights. One run evaluates the standard task, Sensor Failure (each of 11 observation coordinates
+zeroed) and Dynamics Change (gravity x0.1, x0.25, x4, x10), all in one batched Brax rollout per seed.
+
+    python downstream_bc.py --checkpoint runs/<run_name>/checkpoint.pt --domain hopper
+    python downstream_bc.py --baseline mlp --domain hopper
+"""
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+
+import common
+
+
+@dataclass
+class Args:
+    checkpoint: str | None = None
+    """pre-trained checkpoint (any pasta_*.py); not needed with --baseline mlp"""
+    baseline: str = "none"
+    """none (the checkpoint's representation), mlp (raw normalised observations) or scratch (its transformer, random weights, trained fully)"""
+    finetune: str = "probe"
+    """probe (transformer frozen), last-layer (its last block trains) or full (everything trains)"""
+    domain: str = "hopper"
+    """the domain to imitate (its dataset and Brax environment)"""
+    data_dir: str = "data/demo"
+    """folder of the `<domain>.npz` datasets"""
+    seeds: int = 2
+    """independent training runs, each evaluated (paper: 5)"""
+    seed: int = 1
+    """seed of the first run; run i uses seed + i"""
+    num_steps: int = 1000
+    """gradient steps (paper: 80,000)"""
+    batch_size: int = 256
+    """windows per step (paper: 1024)"""
+    learning_rate: float = 3e-4
+    """Adam step size (paper: 3e-4)"""
+    head_hidden: int = 512
+    """hidden units of the policy head (paper: 512, GELU)"""
+    mlp_hidden: int = 256
+    """hidden units of each layer of the raw-observation MLP baseline (paper: at least 3 x 256)"""
+    mlp_layers: int = 3
+    """hidden layers of the raw-observation MLP baseline"""
+    num_eval_envs: int = 8
+    """rollouts per seed and evaluation setting (paper: 256)"""
+    episode_length: int = 1000
+    """evaluation horizon (paper: 1000)"""
+    sensor_failure: bool = True
+    """also evaluate with each of the observation coordinates 0..num_sensors-1 zeroed"""
+    num_sensors: int = 11
+    """sensor-failure variants (paper: 11)"""
+    dynamics_change: bool = True
+    """also evaluate at other gravities"""
+    gravities: tuple[float, ...] = (0.1, 0.25, 4.0, 10.0)
+    """gravity multipliers of the dynamics-change variants (paper: 0.1, 0.25, 4, 10)"""
+    bootstrap_reps: int = 2000
+    """bootstrap resamples of the printed IQM intervals"""
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    wandb_mode: str = "offline"
+    """wandb mode: online, offline or disabled"""
+    wandb_project: str = "pasta"
+    """wandb project"""
+    wandb_entity: str | None = None
+    """wandb entity (team)"""
+
+
+def check_args(args: Args):
+    if args.baseline not in ("none", "mlp", "scratch"):
+        raise SystemExit(f"error: unknown --baseline {args.baseline!r}; valid: none, mlp, scratch")
+    if args.finetune not in ("probe", "last-layer", "full"):
+        raise SystemExit(f"error: unknown --finetune {args.finetune!r}; valid: probe, last-layer, full")
+    if args.baseline != "mlp" and not args.checkpoint:
+        raise SystemExit("error: --checkpoint is needed (or --baseline mlp)")
+    if args.domain not in common.DOMAINS:
+        raise SystemExit(f"error: unknown domain {args.domain!r}; valid: {', '.join(common.DOMAINS)}")
+    if not 0 <= args.num_sensors <= common.DOMAINS[args.domain].obs_dim:
+        raise SystemExit(f"error: --num-sensors {args.num_sensors} is out of range for {args.domain} (0..{common.DOMAINS[args.domain].obs_dim})")
+    if any(g <= 0 for g in args.gravities):
+        raise SystemExit(f"error: gravity multipliers must be positive, got {args.gravities}")
+    for name in ("seeds", "num_steps", "batch_size", "num_eval_envs", "episode_length"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+
+
+def load_checkpoint(path: str, device: str = "cpu"):
+    """Rebuild the pre-trained model of a checkpoint (either tokenization level) from common.py alone."""
+    if not os.path.exists(path):
+        raise SystemExit(f"error: checkpoint {path} not found")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+        cfg = common.TransformerConfig(**ckpt["model_config"])
+        if ckpt["tokenization"] == "modality":
+            model = common.ModalityTransformer(cfg, list(ckpt["domains"]))
+        else:
+            model = common.Transformer(cfg)
+        model.load_state_dict(ckpt["model"])
+    except SystemExit:
+        raise
+    except Exception as e:
+        raise SystemExit(f"error: {path} is not a usable PASTA checkpoint: {type(e).__name__}: {e}")
+    return model.to(device).eval(), ckpt
+
+
+def evaluation_settings(args: Args):
+    """(task, variant, gravity multiplier, zeroed observation coordinate or -1) of every evaluation."""
+    settings = [("standard", "standard", 1.0, -1)]
+    if args.sensor_failure:
+        settings += [("sensor_failure", f"sensor_{i}", 1.0, i) for i in range(args.num_sensors)]
+    if args.dynamics_change:
+        settings += [("dynamics_change", f"gravity_x{g:g}", g, -1) for g in args.gravities]
+    return settings
+
+
+def normalised_score(returns, random_return, expert_return):
+    """Expert-normalised score: 0 for the random policy's return, 1 for the expert's."""
+    return (returns - random_return) / (expert_return - random_return)
+
+
+def sensor_mask(sensors, obs_dim):
+    """(E, obs_dim) multipliers: 0 on each env's failed observation coordinate (-1: none), 1 elsewhere."""
+    sensors = torch.as_tensor(sensors)
+    keep = torch.ones(len(sensors), obs_dim)
+    failed = sensors >= 0
+    keep[failed, sensors[failed]] = 0.0
+    return keep
+
+
+def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
+    """Jitted reset and step of len(gravity_scales) Brax envs, env i with gravity x gravity_scales[i]."""
+    import jax
+    from brax import envs
+    from brax.envs.wrappers.training import DomainRandomizationVmapWrapper, EpisodeWrapper
+
+    base = envs.get_environment(spec.brax_env, backend=backend)
+    g0 = base.sys.gravity
+
+    def with_gravity(sys):  # sys.gravity for generalized/positional/spring, sys.opt.gravity for mjx
+        g = g0 * jax.numpy.asarray(gravity_scales, dtype=g0.dtype)[:, None]  # (E, 3)
+        axes = jax.tree.map(lambda _: None, sys).tree_replace({"opt.gravity": 0}).replace(gravity=0)
+        return sys.tree_replace({"opt.gravity": g}).replace(gravity=g), axes
+
+    env = DomainRandomizationVmapWrapper(EpisodeWrapper(base, episode_length, 1), with_gravity)
+    return jax.jit(env.reset), jax.jit(env.step)
+
+
+@torch.no_grad()
+def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, tokenizer, windows, device):
+    """Returns (E,) of one episode per env, early termination respected. Each env keeps its own token
+    history, windowed by `windows` exactly as in training (`windows` None: the policy reads raw obs)."""
+    import jax
+    from tqdm import tqdm
+
+    E = len(keep)
+    state = env_reset(jax.random.split(jax.random.PRNGKey(seed), E))
+    history = torch.full((E * horizon, spec.step_len), tokenizer.pad_token, dtype=torch.long, device=device)
+    first = (torch.arange(E * horizon, device=device) // horizon) * horizon  # each env's history is one episode
+    total, alive = torch.zeros(E, device=device), torch.ones(E, device=device)
+    for t in tqdm(range(horizon), desc=f"rollout seed {seed}, {E} envs", leave=False):
+        o = torch.from_dlpack(state.obs).to(device) * keep  # (E, K), failed sensors read 0
+        rows = torch.arange(E, device=device) * horizon + t
+        history[rows, : spec.obs_dim] = tokenizer.encode(o, "observations")
+        a = policy(obs=o) if windows is None else policy(window=windows(history, first, rows))
+        history[rows, spec.obs_dim :] = tokenizer.encode(a, "actions")
+        state = env_step(state, jax.dlpack.from_dlpack(a.float().contiguous()))
+        total += alive * torch.from_dlpack(state.reward).to(device)
+        alive *= 1.0 - torch.from_dlpack(state.done).to(device)
+        if not alive.any():
+            break
+    return total
+
+
+class Policy(nn.Module):
+    """tanh(head(T(s_t))) on a (pre-trained) transformer, or an MLP on normalised raw observations."""
+
+    def __init__(self, encoder, args: Args, spec, obs_mean, obs_std, causal: bool):
+        super().__init__()
+        self.encoder, self.causal = encoder, causal
+        self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
+        if encoder is None:
+            layers, width = [], spec.obs_dim
+            for _ in range(args.mlp_layers):
+                layers += [nn.Linear(width, args.mlp_hidden), nn.ReLU()]
+                width = args.mlp_hidden
+            self.head = nn.Sequential(*layers, nn.Linear(width, spec.act_dim))
+        else:
+            D = encoder.cfg.n_embd
+            self.head = nn.Sequential(nn.Linear(D, args.head_hidden), nn.GELU(), nn.Linear(args.head_hidden, spec.act_dim))
+
+    def representation(self, window):
+        if isinstance(self.encoder, common.ModalityTransformer):
+            hidden = self.encoder(window)
+        else:
+            hidden = self.encoder(window["tokens"], window["components"], window["valid"], causal=self.causal)  # (B, T, D)
+        return hidden[torch.arange(len(hidden)), window["length"] - 1]  # the last observed token, s_t
+
+    def forward(self, window=None, obs=None):
+        if self.encoder is None:
+            return torch.tanh(self.head((obs - self.obs_mean) / self.obs_std))
+        return torch.tanh(self.head(self.representation(window)))
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    spec = common.DOMAINS[args.domain]
+    tokenizer = common.Tokenizer()
+    pretrained, ckpt = (None, None) if args.baseline == "mlp" else load_checkpoint(args.checkpoint, device)
+    if ckpt is not None:
+        tokenizer = common.Tokenizer(**ckpt["tokenizer"])
+        if args.domain not in ckpt["domains"]:
+            raise SystemExit(f"error: {args.domain} is not in the checkpoint, which was trained on {', '.join(ckpt['domains'])}")
+    path = os.path.join(args.data_dir, f"{args.domain}.npz")
+    try:
+        with np.load(path) as f:
+            obs, act, starts, meta = f["observations"], f["actions"], f["episode_starts"], json.loads(str(f["metadata"]))
+    except Exception as e:
+        raise SystemExit(f"error: cannot read dataset {path}: {type(e).__name__}: {e}")
+    if obs.shape[1:] != (spec.obs_dim,) or act.shape[1:] != (spec.act_dim,):
+        raise SystemExit(f"error: {path} does not match {args.domain} ({spec.obs_dim} / {spec.act_dim})")
+    expert, random_return = meta["expert_return"], meta["random_return"]
+    tokens = torch.from_numpy(common.step_tokens(tokenizer, obs, act))
+    episode_start = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
+    obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
+    modality = ckpt is not None and ckpt["tokenization"] == "modality"
+    causal = ckpt is not None and ckpt["objective"] == "c-gpt"
+    context_len = ckpt["model_config"]["context_len"] if ckpt else 0
+    context_steps = (ckpt["args"].get("context_steps", 0) or common.matching_steps(args.domain, context_len)) if ckpt else 0
+
+    def windows(tok, first, ends):
+        if modality:
+            return common.cut_step_windows(tok, first, ends, args.domain, tokenizer, context_steps)
+        return common.cut_windows(tok, first, ends, args.domain, tokenizer, context_len)
+
+    def inputs(ends):  # what the policy reads at the dataset steps `ends`
+        if args.baseline == "mlp":
+            return {"obs": torch.from_numpy(obs[ends.numpy()]).to(device)}
+        return {"window": {k: v.to(device) for k, v in windows(tokens, episode_start, ends).items()}}
+
+    run_name = f"{args.domain}__{args.exp_name}__{args.baseline if args.baseline != 'none' else ckpt['objective'] + '-' + args.finetune}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    import wandb
+    from tqdm import tqdm
+
+    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=asdict(args), dir=run_dir)
+
+    # one batched environment for every evaluation setting: per-env gravity, per-env zeroed sensor
+    settings = evaluation_settings(args)
+    N, S = args.num_eval_envs, len(settings)
+    env_reset, env_step = make_eval_env(spec, meta.get("backend", "positional"), np.repeat([g for _, _, g, _ in settings], N), args.episode_length)
+    keep = sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim).to(device)
+
+    scores = []
+    for run in range(args.seeds):
+        seed = args.seed + run
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        encoder = None
+        if args.baseline != "mlp":
+            encoder, _ = load_checkpoint(args.checkpoint, device)
+            if args.baseline == "scratch":  # same architecture, random weights
+                encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
+        policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
+        if encoder is not None:
+            core = encoder.core if modality else encoder
+            trainable = {"probe": [], "last-layer": list(core.blocks[-1].parameters()),
+                         "full": list(encoder.parameters())}["full" if args.baseline == "scratch" else args.finetune]
+            for p in encoder.parameters():
+                p.requires_grad_(False)
+            for p in trainable:
+                p.requires_grad_(True)
+        # ---------------------------------------------------------------------- behaviour cloning
+        optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=args.learning_rate)
+        pbar = tqdm(range(args.num_steps), desc=f"BC seed {seed}")
+        for step in pbar:
+            ends = torch.randint(len(obs), (args.batch_size,), generator=gen)
+            loss = ((policy(**inputs(ends)) - torch.from_numpy(act[ends.numpy()]).to(device)) ** 2).mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if step % 50 == 0 or step == args.num_steps - 1:
+                pbar.set_postfix(loss=f"{loss.item():.4f}")
+                wandb.log({f"seed{seed}/bc_loss": loss.item()}, step=run * args.num_steps + step)
+
+        torch.save(policy.state_dict(), os.path.join(run_dir, f"policy_seed{seed}.pt"))
+        policy.eval()
+        returns = rollout(policy, env_reset, env_step, keep, seed, args.episode_length, spec, tokenizer,
+                          None if args.baseline == "mlp" else windows, device).view(S, N).cpu().numpy()
+        for (task, variant, _, _), r in zip(settings, returns):
+            score = normalised_score(r, random_return, expert)
+            scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean())})
+            wandb.summary[f"{task}/{variant}/seed{seed}/score"] = float(score.mean())
+
+    # IQM with 95% stratified bootstrap intervals over seeds and variants (rliable)
+    from rliable import library as rly
+    from rliable import metrics
+
+    table = {}
+    for task in dict.fromkeys(s[0] for s in settings):
+        variants = list(dict.fromkeys(s["variant"] for s in scores if s["task"] == task))
+        matrix = np.array([[next(s["score"] for s in scores if s["task"] == task and s["variant"] == v and s["seed"] == args.seed + i)
+                            for v in variants] for i in range(args.seeds)])  # (seeds, variants)
+        point, interval = rly.get_interval_estimates({task: matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=args.bootstrap_reps)
+        table[task] = {"iqm": float(point[task][0]), "ci_low": float(interval[task][0, 0]), "ci_high": float(interval[task][1, 0]), "variants": len(variants)}
+        wandb.summary[f"{task}/iqm"] = table[task]["iqm"]
+    print(f"\n{args.domain}, {'BC on ' + ckpt['objective'] + ' (' + args.finetune + ')' if args.baseline == 'none' else args.baseline + ' baseline'}:")
+    print(f"{'task':<18}{'IQM':>8}  95% CI            variants")
+    for task, r in table.items():
+        print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
+    out = {"args": asdict(args), "algorithm": "bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune,
+           "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
+           "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return,
+           "scores": scores, "iqm": table, "command": " ".join(sys.argv)}
+    with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
+        json.dump(out, f, indent=2)
+    os.replace(os.path.join(run_dir, "scores.json.tmp"), os.path.join(run_dir, "scores.json"))
+    wandb.finish()
+    print(f"-> {os.path.join(run_dir, 'scores.json')}")

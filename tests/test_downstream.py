@@ -1,0 +1,172 @@
+"""downstream_bc.py / downstream_td3bc.py: sensor failure, gravity, scores, rollout windows, fine-tuning modes."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import common
+import downstream_bc as D
+from conftest import run_script
+
+TINY = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
+        "--wandb-mode", "disabled"]
+FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50",
+        "--wandb-mode", "disabled"]
+
+
+def test_sensor_mask_zeroes_exactly_the_chosen_coordinate():
+    keep = D.sensor_mask(np.array([-1, 0, 3, 10]), 11)
+    assert keep.shape == (4, 11)
+    assert keep[0].eq(1).all()
+    for row, i in ((1, 0), (2, 3), (3, 10)):
+        assert keep[row, i] == 0 and keep[row].sum() == 10
+
+
+def test_normalised_score():
+    assert D.normalised_score(np.array(-20.0), -20.0, 300.0) == 0.0
+    assert D.normalised_score(np.array(300.0), -20.0, 300.0) == 1.0
+    assert D.normalised_score(np.array(140.0), -20.0, 300.0) == pytest.approx(0.5)
+
+
+def test_evaluation_settings():
+    s = D.evaluation_settings(D.Args(checkpoint="x"))
+    assert len(s) == 16 and [t for t, *_ in s].count("sensor_failure") == 11
+    assert [g for t, _, g, _ in s if t == "dynamics_change"] == [0.1, 0.25, 4.0, 10.0]
+    assert sorted(i for t, _, _, i in s if t == "sensor_failure") == list(range(11))
+
+
+@pytest.fixture(scope="module")
+def hopper_env():
+    # envs 0 and 1 at gravity x1, env 2 at x4, one compiled reset / step for the module
+    return D.make_eval_env(common.DOMAINS["hopper"], "positional", [1.0, 1.0, 4.0], 30)
+
+
+def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
+    import jax
+    import jax.numpy as jnp
+
+    reset, step = hopper_env
+    state = reset(jnp.stack([jax.random.PRNGKey(0)] * 3))  # the same start for the three envs
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (20, 1, 3), minval=-1, maxval=1)
+    for a in actions:
+        state = step(state, jnp.repeat(a, 3, 0))
+    obs = np.asarray(state.obs)
+    np.testing.assert_allclose(obs[0], obs[1])
+    assert np.abs(obs[2] - obs[0]).max() > 1e-2
+
+
+class Recorder(nn.Module):
+    """A policy that plays fixed pseudo-random actions and keeps every window it is shown."""
+
+    def __init__(self, n_envs, horizon):
+        super().__init__()
+        self.actions = torch.rand(horizon, n_envs, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+        self.seen, self.t = [], 0
+
+    def forward(self, window=None, obs=None):
+        self.seen.append({k: v.clone() for k, v in window.items()})
+        self.t += 1
+        return self.actions[self.t - 1]
+
+
+def test_rollout_windows_match_the_training_windows(hopper_env):
+    import jax
+
+    reset, step = hopper_env
+    spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
+    H = 30
+    keep = D.sensor_mask(np.array([-1, 2, -1]), spec.obs_dim)
+    policy = Recorder(3, H)
+
+    def windows(tokens, first, ends):
+        return common.cut_windows(tokens, first, ends, "hopper", tok, 128)
+
+    D.rollout(policy, reset, step, keep, 5, H, spec, tok, windows, "cpu")
+    # replay the same actions from the same start, and window the trajectory as a dataset
+    state = reset(jax.random.split(jax.random.PRNGKey(5), 3))
+    obs = []
+    for t in range(len(policy.seen)):
+        obs.append(np.asarray(state.obs) * keep.numpy())
+        state = step(state, jax.numpy.asarray(policy.actions[t].numpy()))
+    obs = np.stack(obs, 1)  # (E, T, K)
+    T = len(policy.seen)
+    for e in range(3):
+        steps = common.step_tokens(tok, obs[e], policy.actions[:T, e].numpy())
+        ref = common.cut_windows(steps, np.zeros(T, int), np.arange(T), "hopper", tok, 128)
+        for t in range(T):
+            for k in ("tokens", "components", "kinds", "valid", "length"):
+                assert torch.equal(policy.seen[t][k][e], ref[k][t]), (e, t, k)
+    last = policy.seen[-1]
+    n = int(last["length"][1])
+    assert last["tokens"][1, n - spec.obs_dim + 2] == tok.encode(np.zeros(1))[0]  # env 1's sensor 2 reads 0 in s_t
+    assert last["tokens"][0, n - spec.obs_dim + 2] != tok.encode(np.zeros(1))[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(synthetic_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pre")
+    proc = run_script("pasta_cbert.py", "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.3", cwd=out)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (out / "runs").iterdir()
+    return run_dir / "checkpoint.pt"
+
+
+def run_downstream(script, tmp_path, synthetic_data, *argv):
+    proc = run_script(script, "--domain", "hopper", "--data-dir", str(synthetic_data), *FAST, *argv, cwd=tmp_path,
+                      env={"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = [d for d in (tmp_path / "runs").iterdir() if "downstream" in d.name]
+    return run_dir, json.load(open(run_dir / "scores.json"))
+
+
+def check_scores(out, seeds=(1, 2)):
+    assert {(s["task"], s["seed"]) for s in out["scores"]} == {(t, s) for t in ("standard", "sensor_failure", "dynamics_change") for s in seeds}
+    assert len(out["scores"]) == 16 * len(seeds) and all(np.isfinite(s["score"]) for s in out["scores"])
+    assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
+
+
+@pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
+def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune)
+    check_scores(out)
+    before = torch.load(tiny_checkpoint, weights_only=False)["model"]
+    after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    if finetune == "probe":
+        assert changed == set()  # bit-identical
+    elif finetune == "last-layer":
+        assert changed and all(k.startswith("blocks.1.") for k in changed)
+    else:
+        assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
+
+
+@pytest.mark.parametrize("baseline", ["mlp", "scratch"])
+def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
+    argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline == "scratch" else [])
+    _, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv)
+    check_scores(out)
+    assert out["baseline"] == baseline
+
+
+@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"]])
+def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
+    _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
+    check_scores(out)
+    assert out["algorithm"] == "td3bc"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--checkpoint", "missing.pt"], "not found"),
+    (["--checkpoint", "CKPT", "--domain", "walker2d"], "not in the checkpoint"),
+    (["--checkpoint", "CKPT", "--num-sensors", "12"], "out of range"),
+    (["--checkpoint", "CKPT", "--gravities", "1.0", "-4"], "must be positive"),
+    (["--baseline", "none"], "--checkpoint is needed"),
+])
+def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
+    argv = [str(tiny_checkpoint) if a == "CKPT" else a for a in argv]
+    proc = run_script("downstream_bc.py", "--data-dir", str(synthetic_data), "--wandb-mode", "disabled", *argv, cwd=tmp_path)
+    assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
