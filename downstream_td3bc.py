@@ -380,6 +380,7 @@ if __name__ == "__main__":
         variants = list(dict.fromkeys(s["variant"] for s in scores if s["task"] == task))
         matrix = np.array([[next(s["score"] for s in scores if s["task"] == task and s["variant"] == v and s["seed"] == args.seed + i)
                             for v in variants] for i in range(args.seeds)])  # (seeds, variants)
+        np.random.seed(args.seed)  # rliable's stratified bootstrap draws from numpy's global generator
         point, interval = rly.get_interval_estimates({task: matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=args.bootstrap_reps)
         table[task] = {"iqm": float(point[task][0]), "ci_low": float(interval[task][0, 0]), "ci_high": float(interval[task][1, 0]), "variants": len(variants)}
         wandb.summary[f"{task}/iqm"] = table[task]["iqm"]

@@ -1,0 +1,199 @@
+"""Turn many runs into the paper's tables and figures: Table 1, Table 2, Figures 2a, 2b, 3a and 3b.
+
+Reads every `scores.json` (downstream_bc.py, downstream_td3bc.py) and `zeroshot.json` (zeroshot_eval.py)
+under `--runs`, groups them by what their configs say (never by run names), and writes markdown tables
+and PNG figures to `--out`. Statistics come from rliable: means and IQMs with 95% stratified bootstrap
+intervals, performance profiles. A cell with no runs is shown as missing, never filled in.
+
+    python report.py --runs runs --out report
+"""
+
+import glob
+import json
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import tyro
+
+DOMAINS = ("halfcheetah", "hopper", "walker2d", "ant")
+OBJECTIVES = ("c-gpt", "c-bert", "c-mtm", "c-smart", "mtm", "smart")
+TASKS = {"IL": ("bc", "standard"), "Off-RL": ("td3bc", "standard"), "Sensor failure": ("bc", "sensor_failure"),
+         "Dynamics change": ("bc", "dynamics_change")}
+
+
+@dataclass
+class Args:
+    runs: str = "runs"
+    """folder searched (recursively) for scores.json and zeroshot.json"""
+    out: str = "report"
+    """where the tables (tables.md) and figures (PNG) go"""
+    reps: int = 2000
+    """bootstrap resamples"""
+    seed: int = 0
+    """seed of the bootstrap"""
+
+
+def load_runs(root: str):
+    """(downstream score rows, zero-shot results): one row per (run, task, variant, seed)."""
+    rows, zeroshot = [], []
+    for path in sorted(glob.glob(os.path.join(root, "**", "scores.json"), recursive=True)):
+        run = json.load(open(path))
+        pre = run.get("pretrain_domains") or []
+        method = {"mlp": "mlp", "scratch": "scratch"}.get(run["baseline"], "pretrained")
+        for s in run["scores"]:
+            rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method=method, objective=run.get("objective"),
+                             tokenization=run.get("tokenization"), finetune=run["finetune"] if method == "pretrained" else None,
+                             multi_domain=len(pre) > 1 if method == "pretrained" else None, task=s["task"], variant=s["variant"],
+                             seed=s["seed"], score=s["score"], run=path))
+    for path in sorted(glob.glob(os.path.join(root, "**", "zeroshot.json"), recursive=True)):
+        zeroshot.append(json.load(open(path)))
+    return rows, zeroshot
+
+
+def score_matrix(rows):
+    """(seeds, variants) matrix of the rows' scores, or None. Seeds missing for a variant are dropped,
+    keeping the seeds every variant has, so the matrix is rectangular as rliable needs."""
+    if not rows:
+        return None
+    variants = sorted({(r["domain"], r["algorithm"], r["task"], r["variant"]) for r in rows})
+    by = {}
+    for r in rows:
+        by.setdefault((r["domain"], r["algorithm"], r["task"], r["variant"]), {})[(r["run"], r["seed"])] = r["score"]
+    seeds = sorted(set.intersection(*(set(v) for v in by.values())))
+    if not seeds:
+        return None
+    return np.array([[by[v][s] for v in variants] for s in seeds])
+
+
+def estimate(matrix, metric: str, reps: int, seed: int):
+    """Point estimate and 95% stratified bootstrap interval (rliable) of `metric` ('mean' or 'iqm')."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    func = {"mean": metrics.aggregate_mean, "iqm": metrics.aggregate_iqm}[metric]
+    np.random.seed(seed)  # rliable's stratified bootstrap draws from numpy's global generator
+    point, interval = rly.get_interval_estimates({"x": matrix}, lambda x: np.array([func(x)]), reps=reps)
+    return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
+
+
+def select(rows, **want):
+    return [r for r in rows if all(r[k] == v for k, v in want.items())]
+
+
+def best(rows, key, metric, reps, seed):
+    """The group (by `key`, e.g. objective and fine-tuning) with the highest point estimate, as in the
+    paper's Table 1 ("the maximum performance obtained"), with its label."""
+    groups = {}
+    for r in rows:
+        groups.setdefault(tuple(r[k] for k in key), []).append(r)
+    found = [(estimate(m, metric, reps, seed), label) for label, g in groups.items() if (m := score_matrix(g)) is not None]
+    return max(found, key=lambda x: x[0][0]) if found else (None, None)
+
+
+def cell(est):
+    return "—" if est is None else f"{est[0]:.3f} [{est[1]:.3f}, {est[2]:.3f}]"
+
+
+def tables(rows, reps, seed):
+    """Markdown of Tables 1 and 2 (means with 95% CIs; '—' where no run exists)."""
+    lines = ["## Table 1: raw-observation MLP vs modality-level vs component-level tokenisation", "",
+             "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper.", "",
+             "| Domain | Task | RL policy from raw obs | Modality-level | Component-level |", "| --- | --- | --- | --- | --- |"]
+    for domain in DOMAINS:
+        for task, (algorithm, kind) in TASKS.items():
+            sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
+            mlp = score_matrix(select(sel, method="mlp"))
+            n = len({r["variant"] for r in sel}) or {"sensor_failure": 11, "dynamics_change": 4}.get(kind, 1)
+            mod, _ = best(select(sel, method="pretrained", tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
+            comp, _ = best(select(sel, method="pretrained", tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
+            lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(mod)} | {cell(comp)} |")
+    lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
+              "| Domain | Task | Multi-domain | Single-domain | RL policy from raw obs | No pre-training |", "| --- | --- | --- | --- | --- | --- |"]
+    for domain in DOMAINS:
+        for task in ("Sensor failure", "Dynamics change"):
+            algorithm, kind = TASKS[task]
+            sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
+            bert = select(sel, method="pretrained", objective="c-bert")
+            multi, _ = best(select(bert, multi_domain=True), ("finetune",), "mean", reps, seed)
+            single, _ = best(select(bert, multi_domain=False), ("finetune",), "mean", reps, seed)
+            others = [score_matrix(select(sel, method=m)) for m in ("mlp", "scratch")]
+            others = [None if m is None else estimate(m, "mean", reps, seed) for m in others]
+            lines.append(f"| {domain} | {task} | {cell(multi)} | {cell(single)} | {cell(others[0])} | {cell(others[1])} |")
+    return "\n".join(lines) + "\n"
+
+
+def figures(rows, zeroshot, out, reps, seed):
+    """Figures 2a, 2b, 3a, 3b as PNG files; methods without runs are left out of a figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import library as rly
+
+    written = []
+    # 2a: IQM per objective, full fine-tuning, all domains and tasks
+    est = {o: estimate(m, "iqm", reps, seed) for o in OBJECTIVES if (m := score_matrix(select(rows, method="pretrained", objective=o, finetune="full"))) is not None}
+    if est:
+        fig, ax = plt.subplots(figsize=(6, 3))
+        names = list(est)
+        ax.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T, color="tab:blue")
+        ax.set_xlabel("IQM of expert-normalised score (95% CI)")
+        ax.set_title("Figure 2a: pre-training objectives, full fine-tuning")
+        fig.tight_layout(), fig.savefig(os.path.join(out, "fig2a_objectives.png"), dpi=100), plt.close(fig)
+        written.append("fig2a_objectives.png")
+    # 2b: zero-shot errors per objective (modality prediction, MSE in mu-law space, mean over domains)
+    zs = {}
+    for z in zeroshot:
+        for key, r in z["results"].items():
+            domain, task, form = key.split("/")
+            if form == "modality":
+                zs.setdefault(z["objective"], {}).setdefault(task, []).append(r["model"]["mse_mu_law"])
+    if zs:
+        fig, axes = plt.subplots(1, 3, figsize=(10, 3))
+        for ax, task in zip(axes, ("AP", "FP", "IP")):
+            names = [o for o in OBJECTIVES if task in zs.get(o, {})]
+            m = [np.mean([v["mean"] for v in zs[o][task]]) for o in names]
+            lo = [np.mean([v["ci_low"] for v in zs[o][task]]) for o in names]
+            hi = [np.mean([v["ci_high"] for v in zs[o][task]]) for o in names]
+            ax.bar(names, m, yerr=np.array([np.subtract(m, lo), np.subtract(hi, m)]), color="tab:orange")
+            ax.set_title(f"{task} error"), ax.tick_params(axis="x", rotation=45)
+        axes[0].set_ylabel("MSE, mu-law space (95% CI)")
+        fig.suptitle("Figure 2b: zero-shot prediction"), fig.tight_layout()
+        fig.savefig(os.path.join(out, "fig2b_zeroshot.png"), dpi=100), plt.close(fig)
+        written.append("fig2b_zeroshot.png")
+    # 3a / 3b: performance profiles
+    taus = np.linspace(0.0, 1.5, 31)
+    for name, groups in (("fig3a_finetuning.png", {"full": dict(method="pretrained", finetune="full"), "last-layer": dict(method="pretrained", finetune="last-layer"),
+                                                    "probe": dict(method="pretrained", finetune="probe"), "raw MLP": dict(method="mlp")}),
+                         ("fig3b_pretraining.png", {"multi-domain": dict(method="pretrained", multi_domain=True), "single-domain": dict(method="pretrained", multi_domain=False),
+                                                     "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")})):
+        mats = {k: m for k, want in groups.items() if (m := score_matrix(select(rows, **want))) is not None}
+        if not mats:
+            continue
+        np.random.seed(seed)
+        profiles, cis = rly.create_performance_profile(mats, taus, reps=reps)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for k in mats:
+            ax.plot(taus, profiles[k], label=k)
+            ax.fill_between(taus, cis[k][0], cis[k][1], alpha=0.15)
+        ax.set_xlabel("expert-normalised score τ"), ax.set_ylabel("fraction of runs with score > τ"), ax.legend()
+        ax.set_title("Figure 3a: fine-tuning" if "3a" in name else "Figure 3b: pre-training data")
+        fig.tight_layout(), fig.savefig(os.path.join(out, name), dpi=100), plt.close(fig)
+        written.append(name)
+    return written
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    rows, zeroshot = load_runs(args.runs)
+    if not rows and not zeroshot:
+        raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
+    os.makedirs(args.out, exist_ok=True)
+    md = tables(rows, args.reps, args.seed)
+    with open(os.path.join(args.out, "tables.md"), "w") as f:
+        f.write(md)
+    written = figures(rows, zeroshot, args.out, args.reps, args.seed)
+    print(md)
+    print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len(zeroshot)} zero-shot runs -> "
+          f"{os.path.join(args.out, 'tables.md')}, {', '.join(written) or 'no figures'}")

@@ -1,0 +1,88 @@
+"""report.py: rliable's exact numbers on synthetic score files, missing cells stay missing, figures."""
+
+import json
+
+import numpy as np
+from rliable import library as rly
+from rliable import metrics
+
+import report
+from conftest import run_script
+
+
+def write_run(folder, name, algorithm, domain, baseline="none", finetune="full", objective="c-bert", tokenization="component",
+              pretrain=("halfcheetah", "hopper", "walker2d", "ant"), scores=None):
+    d = folder / name
+    d.mkdir(parents=True)
+    rows = [{"task": t, "variant": v, "seed": s, "score": float(x), "return": 0.0} for (t, v, s), x in scores.items()]
+    json.dump({"algorithm": algorithm, "domain": domain, "baseline": baseline, "finetune": finetune,
+               "objective": None if baseline == "mlp" else objective, "tokenization": None if baseline == "mlp" else tokenization,
+               "pretrain_domains": None if baseline == "mlp" else list(pretrain), "scores": rows}, open(d / "scores.json", "w"))
+
+
+def sensor_scores(rng, seeds=(1, 2, 3)):
+    return {("sensor_failure", f"sensor_{i}", s): rng.uniform(0, 1) for i in range(11) for s in seeds} | \
+           {("standard", "standard", s): rng.uniform(0, 1) for s in seeds}
+
+
+def test_cells_equal_rliable_on_the_same_arrays(tmp_path):
+    rng = np.random.default_rng(0)
+    bert = sensor_scores(rng)
+    mlp = sensor_scores(rng)
+    write_run(tmp_path, "a", "bc", "hopper", scores=bert)
+    write_run(tmp_path, "b", "bc", "hopper", baseline="mlp", finetune="probe", scores=mlp)
+    rows, _ = report.load_runs(str(tmp_path))
+    matrix = report.score_matrix(report.select(rows, method="pretrained", task="sensor_failure"))
+    variants = sorted(f"sensor_{i}" for i in range(11))  # the report's column order
+    direct = np.array([[bert[("sensor_failure", v, s)] for v in variants] for s in (1, 2, 3)])
+    np.testing.assert_array_equal(matrix, direct)
+    for metric, func in (("mean", metrics.aggregate_mean), ("iqm", metrics.aggregate_iqm)):
+        np.random.seed(7)  # rliable draws from numpy's global generator
+        point, interval = rly.get_interval_estimates({"x": direct}, lambda x: np.array([func(x)]), reps=500)
+        assert report.estimate(matrix, metric, 500, 7) == (float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0]))
+    md = report.tables(rows, 500, 7)
+    mean = report.estimate(direct, "mean", 500, 7)
+    line = next(line for line in md.splitlines() if line.startswith("| hopper | Sensor failure"))
+    assert report.cell(mean) in line  # component level: the C-BERT run
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    assert cells[3] == "—"  # no modality-level run: missing, not filled in
+    assert cells[2] != "—"  # the MLP baseline is there
+    assert all(c.count("—") == 3 for c in md.splitlines() if c.startswith("| ant | IL"))  # nothing at all for ant
+
+
+def test_best_of_objectives_and_missing_table2(tmp_path):
+    rng = np.random.default_rng(1)
+    low = {k: v * 0.5 for k, v in sensor_scores(rng).items()}
+    high = {k: v * 0.5 + 0.5 for k, v in sensor_scores(rng).items()}
+    write_run(tmp_path, "low", "bc", "walker2d", objective="mtm", tokenization="modality", scores=low)
+    write_run(tmp_path, "high", "bc", "walker2d", objective="smart", tokenization="modality", scores=high)
+    write_run(tmp_path, "single", "bc", "walker2d", objective="c-bert", pretrain=("walker2d",), scores=low)
+    rows, _ = report.load_runs(str(tmp_path))
+    md = report.tables(rows, 300, 0)
+    line = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure [11]"))
+    high_matrix = report.score_matrix(report.select(rows, objective="smart", task="sensor_failure"))
+    assert report.cell(report.estimate(high_matrix, "mean", 300, 0)) in line
+    t2 = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure |"))
+    cells = [c.strip() for c in t2.split("|")[1:-1]]
+    assert cells[2] == "—" and cells[3] != "—" and cells[4] == "—" and cells[5] == "—"  # only single-domain exists
+
+
+def test_report_script_writes_tables_and_figures(tmp_path):
+    rng = np.random.default_rng(2)
+    runs = tmp_path / "runs"
+    write_run(runs, "a", "bc", "hopper", scores=sensor_scores(rng))
+    write_run(runs, "b", "bc", "hopper", baseline="mlp", scores=sensor_scores(rng))
+    write_run(runs, "c", "bc", "hopper", finetune="probe", scores=sensor_scores(rng))
+    z = runs / "z"
+    z.mkdir()
+    est = {"mean": 0.1, "ci_low": 0.05, "ci_high": 0.2}
+    json.dump({"objective": "c-bert", "results": {f"hopper/{t}/{f}": {"model": {"mse": est, "mse_mu_law": est, "accuracy": est}}
+                                                   for t in ("AP", "FP", "IP") for f in ("component", "modality")}}, open(z / "zeroshot.json", "w"))
+    proc = run_script("report.py", "--runs", str(runs), "--out", str(tmp_path / "out"), "--reps", "200", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = tmp_path / "out"
+    assert (out / "tables.md").read_text().startswith("## Table 1")
+    for name in ("fig2a_objectives.png", "fig2b_zeroshot.png", "fig3a_finetuning.png", "fig3b_pretraining.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name
+    proc = run_script("report.py", "--runs", str(tmp_path / "empty"), cwd=tmp_path)
+    assert proc.returncode != 0 and "no scores.json" in proc.stderr
