@@ -164,6 +164,64 @@ def step_tokens(tokenizer: Tokenizer, observations, actions):
     return torch.cat([obs, act], -1) if isinstance(obs, torch.Tensor) else np.concatenate([obs, act], -1)
 
 
+def token_store(dataset_path: str, tokenizer: Tokenizer, domain: str):
+    """A dataset's step tokens, tokenised once and memory-mapped: ((N, K + L) uint16, (N,) int64).
+
+    The second array holds each step's episode start (its episode index). Both are cached beside the
+    dataset (`<name>.tokens.npy`, `<name>.episodes.npy`, described by `<name>.tokens.json`) and rebuilt
+    when the dataset's content (SHA-256), the tokenizer settings or the domain differ from the recorded
+    ones. Raises ValueError, naming the file, for an unreadable, mismatched or non-finite dataset.
+    """
+    import hashlib
+    import json
+    import os
+    from dataclasses import asdict
+
+    spec = DOMAINS[domain]
+    stem = dataset_path[: -len(".npz")] if dataset_path.endswith(".npz") else dataset_path
+    tok_path, ep_path, meta_path = stem + ".tokens.npy", stem + ".episodes.npy", stem + ".tokens.json"
+    digest = hashlib.sha256()
+    with open(dataset_path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            digest.update(chunk)
+    meta = {"dataset_sha256": digest.hexdigest(), "tokenizer": asdict(tokenizer), "domain": domain, "format": 1}
+    try:
+        with open(meta_path) as f:
+            fresh = json.load(f) == meta and os.path.exists(tok_path) and os.path.exists(ep_path)
+    except (OSError, ValueError):
+        fresh = False
+    if not fresh:
+        try:
+            with np.load(dataset_path) as f:
+                obs, act, starts = f["observations"], f["actions"], f["episode_starts"]
+        except Exception as e:
+            raise ValueError(f"cannot read dataset {dataset_path}: {type(e).__name__}: {e}")
+        if obs.ndim != 2 or obs.shape[1] != spec.obs_dim or act.shape != (len(obs), spec.act_dim) or starts.shape != (len(obs),):
+            raise ValueError(f"{dataset_path}: observations {obs.shape} / actions {act.shape} do not match {domain} ({spec.obs_dim} / {spec.act_dim})")
+        if len(obs) == 0 or not starts[0]:
+            raise ValueError(f"{dataset_path}: empty, or the first step does not start an episode")
+        if tokenizer.vocab_size > 65536:
+            raise ValueError("a uint16 token store needs a vocabulary of at most 65536 tokens")
+        tokens = np.lib.format.open_memmap(tok_path + ".tmp", mode="w+", dtype=np.uint16, shape=(len(obs), spec.step_len))
+        try:
+            for i in range(0, len(obs), 1 << 20):  # in chunks: the store may be larger than memory
+                tokens[i : i + (1 << 20)] = step_tokens(tokenizer, obs[i : i + (1 << 20)], act[i : i + (1 << 20)])
+        except ValueError as e:
+            del tokens
+            os.remove(tok_path + ".tmp")
+            raise ValueError(f"{dataset_path}: {e}")
+        tokens.flush()
+        del tokens
+        np.save(ep_path + ".tmp.npy", np.flatnonzero(starts)[np.cumsum(starts) - 1].astype(np.int64))
+        os.replace(tok_path + ".tmp", tok_path)
+        os.replace(ep_path + ".tmp.npy", ep_path)
+        with open(meta_path + ".tmp", "w") as f:
+            json.dump(meta, f)
+        os.replace(meta_path + ".tmp", meta_path)  # written last: its presence marks a complete store
+    # copy-on-write maps: writable views for torch, the files never change
+    return np.load(tok_path, mmap_mode="c"), np.load(ep_path, mmap_mode="c")
+
+
 def cut_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokenizer, context_len: int = 128):
     """Cut context windows that end on the complete state of each step in `ends`.
 
@@ -185,7 +243,7 @@ def cut_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokenizer, 
     flat_idx = start[:, None] + torch.arange(context_len - 1, device=device)  # (B, C-1)
     valid = flat_idx < stop[:, None]
     flat_idx = torch.where(valid, flat_idx, stop[:, None] - 1)  # any in-range index; masked below
-    body = tokens.reshape(-1)[flat_idx]
+    body = tokens.reshape(-1)[flat_idx].long()  # a uint16 token store gives int64 tokens too
     pos = flat_idx % step_len
     body = torch.where(valid, body, tokenizer.pad_token)
     components = torch.where(valid, pos + 1, 0)
@@ -228,7 +286,7 @@ def cut_step_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokeni
     col = torch.arange(P + 1, device=device)
     real = col[None] < count[:, None]  # (B, P + 1), right-padded
     rows = torch.where(real, ends[:, None] - count[:, None] + 1 + col, 0)
-    steps = torch.where(real[..., None], tokens[rows], tokenizer.pad_token)  # (B, P + 1, K + L)
+    steps = torch.where(real[..., None], tokens[rows].long(), tokenizer.pad_token)  # (B, P + 1, K + L)
     steps[torch.arange(len(ends), device=device), count - 1, spec.obs_dim :] = tokenizer.pad_token  # hide a_t
     steps = F.pad(steps, (0, MAX_STEP_LEN - spec.step_len), value=tokenizer.pad_token)
     T = 2 * (P + 1)

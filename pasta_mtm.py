@@ -96,30 +96,20 @@ def load_datasets(args: Args, tokenizer: common.Tokenizer):
         raise SystemExit(f"error: {e}")
     data = {}
     for name in domains:
-        spec, path = common.DOMAINS[name], os.path.join(args.data_dir, f"{name}.npz")
+        path = os.path.join(args.data_dir, f"{name}.npz")
         if not os.path.exists(path):
             raise SystemExit(f"error: dataset {path} not found; write it with `python collect_sac.py --domains {name} --output-dir {args.data_dir}`")
         try:
-            with np.load(path) as f:
-                obs, act, starts = f["observations"], f["actions"], f["episode_starts"]
-        except Exception as e:
-            raise SystemExit(f"error: cannot read dataset {path}: {type(e).__name__}: {e}")
-        if obs.ndim != 2 or obs.shape[1] != spec.obs_dim or act.shape != (len(obs), spec.act_dim) or starts.shape != (len(obs),):
-            raise SystemExit(f"error: {path}: observations {obs.shape} / actions {act.shape} do not match {name} ({spec.obs_dim} / {spec.act_dim})")
-        if len(obs) == 0 or not starts[0]:
-            raise SystemExit(f"error: {path}: empty, or the first step does not start an episode")
-        try:
-            tokens = common.step_tokens(tokenizer, obs, act)
+            tokens, episode_start = common.token_store(path, tokenizer, name)  # memory-mapped, tokenised once
         except ValueError as e:
-            raise SystemExit(f"error: {path}: {e}")
-        episode = np.cumsum(starts) - 1  # episode id of each step
-        first = np.flatnonzero(starts)
-        n_val = max(1, int(round(args.val_fraction * len(first))))
+            raise SystemExit(f"error: {e}")
+        first = np.flatnonzero(episode_start == np.arange(len(episode_start)))  # first step of each episode
         if len(first) < 2:
             raise SystemExit(f"error: {path}: needs at least 2 episodes for a train/validation split")
+        n_val = max(1, int(round(args.val_fraction * len(first))))
         val_episodes = np.sort(np.random.default_rng(0).permutation(len(first))[:n_val])
-        is_val = np.isin(episode, val_episodes)
-        data[name] = dict(tokens=torch.from_numpy(tokens), episode_start=torch.from_numpy(first[episode]),
+        is_val = np.isin(episode_start, first[val_episodes])
+        data[name] = dict(tokens=torch.from_numpy(tokens), episode_start=torch.from_numpy(episode_start),
                           train_ends=torch.from_numpy(np.flatnonzero(~is_val)), val_ends=torch.from_numpy(np.flatnonzero(is_val)),
                           val_episodes=val_episodes.tolist())
     return data
@@ -144,7 +134,8 @@ def marginal_log_probs(data, tokenizer):
     """(domains, components, bins) log-frequencies of each component's bins in the training split."""
     table = torch.full((len(common.DOMAINS), common.MAX_STEP_LEN + 1, tokenizer.num_bins), 1.0)  # add-one smoothing
     for name, d in data.items():
-        rows = d["tokens"][d["train_ends"]]  # (N, K + L)
+        ends = d["train_ends"][:: max(1, len(d["train_ends"]) // 1_000_000)]  # at most ~1M steps suffice for counts
+        rows = d["tokens"][ends].long()  # (N, K + L)
         for c in range(rows.shape[1]):
             table[common.DOMAINS[name].index, c + 1] += torch.bincount(rows[:, c], minlength=tokenizer.num_bins).float()
     return table.log() - table.sum(-1, keepdim=True).log()

@@ -253,3 +253,53 @@ def test_gradients_flow_through_padded_batch():
     loss = model.logits(model(tokens, comps, valid, causal=True)).logsumexp(-1)[valid].mean()
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+# ------------------------------------------------------------------------------------------ token store
+
+
+def test_token_store_round_trip_and_staleness(tmp_path):
+    from conftest import write_synthetic_dataset
+
+    write_synthetic_dataset(str(tmp_path), "hopper")
+    path = str(tmp_path / "hopper.npz")
+    tok = Tokenizer()
+    d = np.load(path)
+    direct = common.step_tokens(tok, d["observations"], d["actions"])
+    tokens, episode_start = common.token_store(path, tok, "hopper")
+    assert tokens.dtype == np.uint16 and isinstance(tokens, np.memmap)
+    np.testing.assert_array_equal(tokens, direct)
+    np.testing.assert_array_equal(episode_start, np.flatnonzero(d["episode_starts"])[np.cumsum(d["episode_starts"]) - 1])
+    # windows cut from the store equal windows cut from the arrays
+    ends = np.arange(len(direct))
+    a = common.cut_windows(tokens, episode_start, ends, "hopper", tok)
+    b = common.cut_windows(direct, episode_start.copy(), ends, "hopper", tok)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    sa = common.cut_step_windows(tokens, episode_start, ends, "hopper", tok, 4)
+    sb = common.cut_step_windows(direct, episode_start.copy(), ends, "hopper", tok, 4)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # a second call reuses the store; a changed dataset or tokenizer rebuilds it
+    stamp = (tmp_path / "hopper.tokens.npy").stat().st_mtime_ns
+    common.token_store(path, tok, "hopper")
+    assert (tmp_path / "hopper.tokens.npy").stat().st_mtime_ns == stamp
+    changed = dict(d)
+    changed["observations"] = changed["observations"] * 2
+    np.savez(path, **changed)
+    tokens2, _ = common.token_store(path, tok, "hopper")
+    np.testing.assert_array_equal(tokens2, common.step_tokens(tok, changed["observations"], changed["actions"]))
+    tokens3, _ = common.token_store(path, Tokenizer(mu=50.0), "hopper")
+    np.testing.assert_array_equal(tokens3, common.step_tokens(Tokenizer(mu=50.0), changed["observations"], changed["actions"]))
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_token_store_rejects_bad_datasets(tmp_path):
+    from conftest import write_synthetic_dataset
+
+    write_synthetic_dataset(str(tmp_path), "hopper")
+    with pytest.raises(ValueError, match="do not match ant"):
+        common.token_store(str(tmp_path / "hopper.npz"), Tokenizer(), "ant")
+    (tmp_path / "bad.npz").write_bytes(b"nonsense")
+    with pytest.raises(ValueError, match="cannot read dataset"):
+        common.token_store(str(tmp_path / "bad.npz"), Tokenizer(), "hopper")
+    assert not (tmp_path / "bad.tokens.json").exists()
