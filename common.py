@@ -492,3 +492,11 @@ class ModalityTransformer(nn.Module):
                 comps = (first + 1 + torch.arange(dim, device=targets.device)).expand_as(targets)
                 out.append((logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), comps.reshape(-1), torch.full_like(targets.reshape(-1), spec.index)))
         return tuple(torch.cat(parts) for parts in zip(*out))
+
+
+def model_from_checkpoint(ckpt: dict) -> nn.Module:
+    """Rebuild the pre-trained model of a pasta_*.py checkpoint (either tokenization level), weights loaded."""
+    cfg = TransformerConfig(**ckpt["model_config"])
+    model = ModalityTransformer(cfg, list(ckpt["domains"])) if ckpt["tokenization"] == "modality" else Transformer(cfg)
+    model.load_state_dict(ckpt["model"])
+    return model

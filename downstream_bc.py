@@ -101,14 +101,7 @@ def load_checkpoint(path: str, device: str = "cpu"):
         raise SystemExit(f"error: checkpoint {path} not found")
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-        cfg = common.TransformerConfig(**ckpt["model_config"])
-        if ckpt["tokenization"] == "modality":
-            model = common.ModalityTransformer(cfg, list(ckpt["domains"]))
-        else:
-            model = common.Transformer(cfg)
-        model.load_state_dict(ckpt["model"])
-    except SystemExit:
-        raise
+        model = common.model_from_checkpoint(ckpt)
     except Exception as e:
         raise SystemExit(f"error: {path} is not a usable PASTA checkpoint: {type(e).__name__}: {e}")
     return model.to(device).eval(), ckpt
