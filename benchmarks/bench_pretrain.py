@@ -23,7 +23,7 @@ import common  # noqa: E402
 p = argparse.ArgumentParser()
 p.add_argument("--data-dir", default="data/demo")
 p.add_argument("--domains", default="all")
-p.add_argument("--scripts", default="pasta_cgpt,pasta_cbert,pasta_cmtm,pasta_csmart")
+p.add_argument("--scripts", default="pasta_cgpt,pasta_cbert,pasta_cmtm,pasta_csmart,pasta_mtm,pasta_smart")
 p.add_argument("--steps", type=int, default=20)
 p.add_argument("--batch-size", type=int, default=None, help="default: the scripts' default")
 p.add_argument("--n-layer", type=int, default=None)
@@ -32,14 +32,11 @@ cli = p.parse_args()
 device = "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def make(module):
-    args = module.Args(domains=cli.domains, data_dir=cli.data_dir)
-    for k in ("batch_size", "n_layer", "n_embd"):
-        if getattr(cli, k) is not None:
-            setattr(args, k, getattr(cli, k))
+def make(module, data):
     torch.manual_seed(0)
-    model = common.Transformer(common.TransformerConfig(n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd, context_len=args.context_len)).to(device)
-    return args, model, torch.optim.AdamW(model.parameters(), lr=args.learning_rate, fused=device == "cuda")
+    cfg = common.TransformerConfig(n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd, context_len=args.context_len)
+    model = (common.ModalityTransformer(cfg, list(data)) if module.TOKENIZATION == "modality" else common.Transformer(cfg)).to(device)
+    return model, torch.optim.AdamW(model.parameters(), lr=args.learning_rate, fused=device == "cuda")
 
 
 def run(step_fn, steps):
@@ -58,8 +55,12 @@ tokenizer = common.Tokenizer()
 print(f"device: {torch.cuda.get_device_name() if device == 'cuda' else 'cpu'}, torch threads {torch.get_num_threads()}")
 for name in cli.scripts.split(","):
     module = importlib.import_module(name)
-    args, model, opt = make(module)
+    args = module.Args(domains=cli.domains, data_dir=cli.data_dir)
+    for k in ("batch_size", "n_layer", "n_embd"):
+        if getattr(cli, k) is not None:
+            setattr(args, k, getattr(cli, k))
     data = module.load_datasets(args, tokenizer)
+    model, opt = make(module, data)
     gen = torch.Generator().manual_seed(0)
 
     def real_step():
@@ -77,8 +78,12 @@ for name in cli.scripts.split(","):
 
     def bare_step():
         with torch.autocast("cuda", torch.bfloat16, enabled=device == "cuda"):
-            hidden = model(fixed["tokens"], fixed["components"], fixed["valid"])
-            loss = F.cross_entropy(model.logits(hidden[fixed["valid"]]).float(), fixed["tokens"][fixed["valid"]].clamp(max=tokenizer.num_bins - 1))
+            if module.TOKENIZATION == "modality":  # every component of every real token predicted
+                hidden, ((logits, targets, _, _),) = model(fixed, predict=[fixed["valid"] & (fixed["kinds"] >= common.KIND_STATE)])
+            else:  # every real position predicted
+                hidden = model(fixed["tokens"], fixed["components"], fixed["valid"])
+                logits, targets = model.logits(hidden[fixed["valid"]]), fixed["tokens"][fixed["valid"]].clamp(max=tokenizer.num_bins - 1)
+            loss = F.cross_entropy(logits.float(), targets)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
