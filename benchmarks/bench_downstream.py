@@ -1,0 +1,73 @@
+"""Evaluation speed of downstream_bc.py's rollout loop against its bare parts, in one process.
+
+Loop: `downstream_bc.rollout` (Brax step, DLPack hand-off, token history, windows, policy forward).
+Bare: the same jitted batched Brax step alone, plus the same policy's forward on one fixed batch of
+windows of the same shape. The loop's overhead is loop time / (bare step + bare forward) - 1.
+
+    python benchmarks/bench_downstream.py --domain hopper --num-eval-envs 8
+"""
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import common  # noqa: E402
+import downstream_bc as D  # noqa: E402
+
+p = argparse.ArgumentParser()
+p.add_argument("--domain", default="hopper")
+p.add_argument("--num-eval-envs", type=int, default=8, help="per setting; 16 settings")
+p.add_argument("--steps", type=int, default=100)
+p.add_argument("--n-layer", type=int, default=4)
+p.add_argument("--n-embd", type=int, default=128)
+cli = p.parse_args()
+
+import jax  # noqa: E402
+
+spec, tok = common.DOMAINS[cli.domain], common.Tokenizer()
+args = D.Args(checkpoint="none", domain=cli.domain, num_eval_envs=cli.num_eval_envs, episode_length=cli.steps)
+settings = D.evaluation_settings(args)
+N = cli.num_eval_envs
+reset, step = D.make_eval_env(spec, "positional", np.repeat([g for _, _, g, _ in settings], N), cli.steps)
+keep = D.sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim)
+E = len(keep)
+torch.manual_seed(0)
+encoder = common.Transformer(common.TransformerConfig(n_layer=cli.n_layer, n_head=8, n_embd=cli.n_embd)).eval()
+policy = D.Policy(encoder, args, spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False).eval()
+
+
+def windows(tokens, first, ends):
+    return common.cut_windows(tokens, first, ends, cli.domain, tok, 128)
+
+
+D.rollout(policy, reset, step, keep, 0, 3, spec, tok, windows, "cpu")  # compile and warm up
+t = time.perf_counter()
+D.rollout(policy, reset, step, keep, 0, cli.steps, spec, tok, windows, "cpu")
+loop = (time.perf_counter() - t) / cli.steps
+
+state = reset(jax.random.split(jax.random.PRNGKey(0), E))
+action = jax.numpy.zeros((E, spec.act_dim))
+jax.block_until_ready(step(state, action))
+t = time.perf_counter()
+for _ in range(cli.steps):
+    state = step(state, action)
+jax.block_until_ready(state)
+bare_env = (time.perf_counter() - t) / cli.steps
+
+steps_tok = torch.randint(0, 1024, (E * 200, spec.step_len))
+first = (torch.arange(E * 200) // 200) * 200
+fixed = windows(steps_tok, first, torch.arange(E) * 200 + 150)  # full 128-token windows
+with torch.no_grad():
+    policy(window=fixed)
+    t = time.perf_counter()
+    for _ in range(cli.steps):
+        policy(window=fixed)
+bare_policy = (time.perf_counter() - t) / cli.steps
+print(f"device: cpu, {cli.domain}, {E} envs ({len(settings)} settings x {N}), policy on a {cli.n_layer}x{cli.n_embd} transformer")
+print(f"bare Brax step {bare_env * 1e3:.1f} ms + bare policy forward {bare_policy * 1e3:.1f} ms = {(bare_env + bare_policy) * 1e3:.1f} ms per step")
+print(f"rollout loop {loop * 1e3:.1f} ms per step ({E / loop:.0f} env steps/s): overhead {loop / (bare_env + bare_policy) - 1:+.1%}")
