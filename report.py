@@ -26,6 +26,8 @@ TASKS = {"IL": ("bc", "standard"), "Off-RL": ("td3bc", "standard"), "Sensor fail
 class Args:
     runs: str = "runs"
     """folder searched (recursively) for scores.json and zeroshot.json"""
+    datasets: str | None = None
+    """instead: a folder of collect_sac.py datasets, summarised as a table and learning curves"""
     out: str = "report"
     """where the tables (tables.md) and figures (PNG) go"""
     reps: int = 2000
@@ -184,8 +186,44 @@ def figures(rows, zeroshot, out, reps, seed):
     return written
 
 
+def dataset_report(folder: str, out: str):
+    """Markdown table of each dataset's statistics and a PNG of the SAC agents' learning curves."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = ["| domain | transitions | episodes | mean dataset return | expert return | random return | agents x steps | backend | wall time |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for domain in DOMAINS:
+        path = os.path.join(folder, f"{domain}.npz")
+        if not os.path.exists(path):
+            continue
+        with np.load(path) as f:
+            m = json.loads(str(f["metadata"]))
+        lines.append(f"| {domain} | {m['num_transitions']:,} | {m['num_episodes']} | {m['dataset_mean_return']:.0f} | {m['expert_return']:.0f} | "
+                     f"{m['random_return']:.0f} | {len(m['seeds'])} x {m['steps_per_agent']:,} | {m['backend']} | {m['wall_time_s'] / 60:.0f} min |")
+        steps = [c[0] for c in m["learning_curve"]]
+        mean = [np.nanmean([np.nan if r is None else r for r in c[1]]) for c in m["learning_curve"]]
+        ax.plot(steps, mean, marker=".", label=f"{domain} (expert {m['expert_return']:.0f})")
+    ax.set_xlabel("environment steps per agent"), ax.set_ylabel("training episode return (mean over agents)"), ax.legend()
+    ax.set_title(f"SAC learning curves, {folder}")
+    os.makedirs(out, exist_ok=True)
+    fig.tight_layout(), fig.savefig(os.path.join(out, "learning_curves.png"), dpi=100), plt.close(fig)
+    return "\n".join(lines) + "\n"
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if args.datasets:
+        if not glob.glob(os.path.join(args.datasets, "*.npz")):
+            raise SystemExit(f"error: no datasets in {args.datasets}")
+        md = dataset_report(args.datasets, args.out)
+        with open(os.path.join(args.out, "datasets.md"), "w") as f:
+            f.write(md)
+        print(md + f"-> {os.path.join(args.out, 'datasets.md')}, {os.path.join(args.out, 'learning_curves.png')}")
+        raise SystemExit(0)
     rows, zeroshot = load_runs(args.runs)
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")

@@ -86,3 +86,10 @@ def test_report_script_writes_tables_and_figures(tmp_path):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     proc = run_script("report.py", "--runs", str(tmp_path / "empty"), cwd=tmp_path)
     assert proc.returncode != 0 and "no scores.json" in proc.stderr
+
+
+def test_dataset_report(synthetic_data, tmp_path):
+    md = report.dataset_report(str(synthetic_data), str(tmp_path))
+    lines = md.splitlines()
+    assert len(lines) == 2 + 4 and lines[2].startswith("| halfcheetah | 360 | 6 | 60 | 100 | 0 | 1 x 360 | positional | 1 min |")
+    assert (tmp_path / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
