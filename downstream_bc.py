@@ -226,6 +226,9 @@ if __name__ == "__main__":
     if obs.shape[1:] != (spec.obs_dim,) or act.shape[1:] != (spec.act_dim,):
         raise SystemExit(f"error: {path} does not match {args.domain} ({spec.obs_dim} / {spec.act_dim})")
     expert, random_return = meta["expert_return"], meta["random_return"]
+    if expert <= random_return:
+        print(f"warning: {path}: expert return {expert:.1f} is not above the random return {random_return:.1f}; "
+              "normalised scores of this dataset are not meaningful (collect with a larger budget)", file=sys.stderr)
     tokens = torch.from_numpy(common.step_tokens(tokenizer, obs, act))
     episode_start = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
