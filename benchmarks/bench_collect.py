@@ -26,6 +26,7 @@ p.add_argument("--repeats", type=int, default=3)
 cli = p.parse_args()
 
 root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, root)
 out = tempfile.mkdtemp()
 steps = 2 * cli.chunk_steps * cli.num_envs
 sys.argv = ["collect_sac.py", "--domains", cli.domain, "--num-agents", str(cli.num_agents), "--num-envs", str(cli.num_envs),
