@@ -66,7 +66,7 @@ class Args:
     """gradient norm clip"""
     batch_size: int = 64
     """windows per step, across all processes (paper: 4096)"""
-    epochs: float = 3.0
+    epochs: float = 2.0
     """passes over the training tokens (paper: 3)"""
 
     # bookkeeping
