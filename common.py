@@ -407,7 +407,8 @@ class Transformer(nn.Module):
         if components is not None:
             x = x + self.comp_emb(components)
         attn_mask = None
-        if valid is not None and not bool(valid.all()):
+        # on the GPU the mask is always built: asking whether every token is real would stall the host
+        if valid is not None and (valid.is_cuda or not bool(valid.all())):
             # (B, 1, T, T): real keys only, causal if asked; every query sees itself, so that padded
             # rows are never empty (an empty row would give NaN)
             allowed = valid[:, None, None, :].expand(B, 1, T, T)

@@ -120,7 +120,8 @@ def sample_batch(data, split: str, batch_size: int, tokenizer, args: Args, gen: 
         local = idx[(idx >= offsets[i]) & (idx < offsets[i] + sizes[i])] - offsets[i]
         if len(local):
             parts.append(common.cut_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer, args.context_len))
-    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    batch = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return {k: v.pin_memory() for k, v in batch.items()} if torch.cuda.is_available() else batch  # async copies to the GPU
 
 
 def marginal_log_probs(data, tokenizer):
@@ -140,13 +141,13 @@ def marginal_log_probs(data, tokenizer):
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
     device = next(model.parameters()).device
-    hidden = model(batch["tokens"].to(device), batch["components"].to(device), batch["valid"].to(device), causal=True)  # (B, T, D)
+    hidden = model(batch["tokens"].to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=True)  # (B, T, D)
     # the output at position t predicts token t + 1; only state and action tokens are targets
     kinds = batch["kinds"][:, 1:]
     is_target = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # (B, T - 1)
     domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(is_target)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    return [(head(hidden[:, :-1][is_target.to(device)]), batch["tokens"][:, 1:][is_target].to(device),
+    return [(head(hidden[:, :-1][is_target.to(device, non_blocking=True)]), batch["tokens"][:, 1:][is_target].to(device, non_blocking=True),
              batch["components"][:, 1:][is_target], domain[is_target])]
 
 
@@ -272,8 +273,7 @@ if __name__ == "__main__":
             step += 1
             tokens_since += int(batch["valid"].sum()) * world
             if master:
-                pbar.update(1)
-                pbar.set_postfix(loss=f"{loss.item():.3f}")
+                pbar.update(1)  # no loss.item() here: a host sync per step would stall the GPU
             if master and (step % args.eval_interval == 0 or step == total_steps):
                 tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
                 val_loss, val_acc, marginal_ce = evaluate()
@@ -282,6 +282,7 @@ if __name__ == "__main__":
                 wandb.log(record, step=step)
                 with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                     f.write(json.dumps(record) + "\n")
+                pbar.set_postfix(loss=f"{record['train/loss']:.3f}", val=f"{val_loss:.3f}")
                 pbar.write(f"step {step}: train {loss.item():.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
                 t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):

@@ -123,7 +123,8 @@ def sample_batch(data, split: str, batch_size: int, tokenizer, args: Args, gen: 
         local = idx[(idx >= offsets[i]) & (idx < offsets[i] + sizes[i])] - offsets[i]
         if len(local):
             parts.append(common.cut_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer, args.context_len))
-    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    batch = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return {k: v.pin_memory() for k, v in batch.items()} if torch.cuda.is_available() else batch  # async copies to the GPU
 
 
 def marginal_log_probs(data, tokenizer):
@@ -188,13 +189,13 @@ def objective(model, batch, progress, tokenizer, args, gen):
     masked = torch.stack([m for m, _ in patterns])[term, torch.arange(len(term))]  # (B, T): the row's own pattern
     inputs = torch.where(masked, tokenizer.mask_token, batch["tokens"])
     device = next(model.parameters()).device
-    hidden = model(inputs.to(device), batch["components"].to(device), batch["valid"].to(device), causal=False)  # (B, T, D)
+    hidden = model(inputs.to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=False)  # (B, T, D)
     domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
     terms = []
     for i, (_, predicted) in enumerate(patterns):
         predicted = predicted & (term == i)[:, None]
-        terms.append((head(hidden[predicted.to(device)]), batch["tokens"][predicted].to(device), batch["components"][predicted], domain[predicted]))
+        terms.append((head(hidden[predicted.to(device, non_blocking=True)]), batch["tokens"][predicted].to(device, non_blocking=True), batch["components"][predicted], domain[predicted]))
     return terms
 
 # ---------------------------------------------------------------------------------------------- training
@@ -319,8 +320,7 @@ if __name__ == "__main__":
             step += 1
             tokens_since += int(batch["valid"].sum()) * world
             if master:
-                pbar.update(1)
-                pbar.set_postfix(loss=f"{loss.item():.3f}")
+                pbar.update(1)  # no loss.item() here: a host sync per step would stall the GPU
             if master and (step % args.eval_interval == 0 or step == total_steps):
                 tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
                 val_loss, val_acc, marginal_ce = evaluate()
@@ -329,6 +329,7 @@ if __name__ == "__main__":
                 wandb.log(record, step=step)
                 with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                     f.write(json.dumps(record) + "\n")
+                pbar.set_postfix(loss=f"{record['train/loss']:.3f}", val=f"{val_loss:.3f}")
                 pbar.write(f"step {step}: train {loss.item():.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
                 t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):

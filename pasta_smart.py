@@ -126,7 +126,8 @@ def sample_batch(data, split: str, batch_size: int, tokenizer, args: Args, gen: 
         if len(local):
             parts.append(common.cut_step_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer,
                                                  steps[name], max(steps.values())))
-    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    batch = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return {k: v.pin_memory() for k, v in batch.items()} if torch.cuda.is_available() else batch  # async copies to the GPU
 
 
 def marginal_log_probs(data, tokenizer):
@@ -175,9 +176,9 @@ def objective(model, batch, progress, tokenizer, args, gen):
     patterns = smart_masks(batch, progress, tokenizer, gen)
     masked = torch.stack([m for m, _ in patterns])[term, torch.arange(len(term))]  # (B, T): the row's own pattern
     device = next(model.parameters()).device
-    on_device = {k: v.to(device) for k, v in batch.items()}
-    predict = [(predicted & (term == i)[:, None]).to(device) for i, (_, predicted) in enumerate(patterns)]
-    hidden, terms = model(on_device, masked.to(device), causal=False, predict=predict)  # hidden (B, T, D)
+    on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    predict = [(predicted & (term == i)[:, None]).to(device, non_blocking=True) for i, (_, predicted) in enumerate(patterns)]
+    hidden, terms = model(on_device, masked.to(device, non_blocking=True), causal=False, predict=predict)  # hidden (B, T, D)
     return terms
 
 
@@ -303,8 +304,7 @@ if __name__ == "__main__":
             step += 1
             tokens_since += int(batch["valid"].sum()) * world
             if master:
-                pbar.update(1)
-                pbar.set_postfix(loss=f"{loss.item():.3f}")
+                pbar.update(1)  # no loss.item() here: a host sync per step would stall the GPU
             if master and (step % args.eval_interval == 0 or step == total_steps):
                 tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
                 val_loss, val_acc, marginal_ce = evaluate()
@@ -313,6 +313,7 @@ if __name__ == "__main__":
                 wandb.log(record, step=step)
                 with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                     f.write(json.dumps(record) + "\n")
+                pbar.set_postfix(loss=f"{record['train/loss']:.3f}", val=f"{val_loss:.3f}")
                 pbar.write(f"step {step}: train {loss.item():.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
                 t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):

@@ -28,6 +28,8 @@ p.add_argument("--steps", type=int, default=20)
 p.add_argument("--batch-size", type=int, default=None, help="default: the scripts' default")
 p.add_argument("--n-layer", type=int, default=None)
 p.add_argument("--n-embd", type=int, default=None)
+p.add_argument("--compile", action="store_true", help="torch.compile the model, as the scripts' --compile")
+p.add_argument("--peak-tflops", type=float, default=989.4, help="the card's dense bf16 peak, for MFU (H100 SXM: 989.4)")
 cli = p.parse_args()
 device = "cuda" if torch.cuda.is_available() else "cpu"
 
@@ -48,7 +50,17 @@ def run(step_fn, steps):
         tokens += step_fn()
     if device == "cuda":
         torch.cuda.synchronize()
-    return tokens / (time.perf_counter() - t)
+    elapsed = time.perf_counter() - t
+    return tokens / elapsed, steps / elapsed
+
+
+def flops_per_step(model, args):
+    """Model FLOPs of one training step (PaLM / nanoGPT count): 6 per parameter and position outside the
+    embeddings, plus 12 x layers x width x context per position for attention; every position of the batch."""
+    embeddings = sum(m.weight.numel() for m in model.modules() if isinstance(m, torch.nn.Embedding))
+    n = model.num_parameters() - embeddings
+    per_position = 6 * n + 12 * args.n_layer * args.n_embd * args.context_len
+    return per_position * args.batch_size * args.context_len
 
 
 tokenizer = common.Tokenizer()
@@ -61,6 +73,9 @@ for name in cli.scripts.split(","):
             setattr(args, k, getattr(cli, k))
     data = module.load_datasets(args, tokenizer)
     model, opt = make(module, data)
+    flops = flops_per_step(model, args)
+    if cli.compile:
+        model = torch.compile(model)
     gen = torch.Generator().manual_seed(0)
 
     def real_step():
@@ -90,6 +105,7 @@ for name in cli.scripts.split(","):
         opt.step()
         return int(fixed["valid"].sum())
 
-    bare = run(bare_step, cli.steps)
-    real = run(real_step, cli.steps)
-    print(f"{name}: {args.n_layer}x{args.n_embd}, batch {args.batch_size}: real {real:,.0f} tok/s, bare {bare:,.0f} tok/s, ratio {real / bare:.2f}")
+    bare, bare_steps = run(bare_step, cli.steps)
+    real, real_steps = run(real_step, cli.steps)
+    mfu = f", MFU real {real_steps * flops / cli.peak_tflops / 1e12:.1%} bare {bare_steps * flops / cli.peak_tflops / 1e12:.1%}" if device == "cuda" else ""
+    print(f"{name}: {args.n_layer}x{args.n_embd}, batch {args.batch_size}: real {real:,.0f} tok/s, bare {bare:,.0f} tok/s, ratio {real / bare:.2f}{mfu}")
