@@ -72,7 +72,7 @@ class Args:
     """hidden units of each layer of the raw-observation MLP baseline (paper: at least 3 x 256)"""
     mlp_layers: int = 3
     """hidden layers of the raw-observation MLP baseline"""
-    num_eval_envs: int = 8
+    num_eval_envs: int = 4
     """rollouts per seed and evaluation setting (paper: 256)"""
     episode_length: int = 1000
     """evaluation horizon (paper: 1000)"""
@@ -234,10 +234,21 @@ class Policy(nn.Module):
             hidden = self.encoder(window["tokens"], window["components"], window["valid"], causal=self.causal)  # (B, T, D)
         return hidden[torch.arange(len(hidden)), window["length"] - 1]  # the last observed token, s_t
 
-    def forward(self, window=None, obs=None):
+    def forward(self, window=None, obs=None, features=None):
         if self.encoder is None:
             return torch.tanh(self.head((obs - self.obs_mean) / self.obs_std))
-        return torch.tanh(self.head(self.representation(window)))
+        return torch.tanh(self.head(self.representation(window) if features is None else features))  # features: cached T(s)
+
+
+@torch.no_grad()
+def dataset_representations(policy, windows, num_steps: int, device, batch_size: int = 1024):
+    """(num_steps, D) T(s_t) of every dataset step t on the CPU, for a frozen transformer; `windows(ends)`
+    cuts the training windows that end at the steps `ends`."""
+    from tqdm import tqdm
+
+    ends = torch.arange(num_steps).split(batch_size)
+    return torch.cat([policy.representation({k: v.to(device) for k, v in windows(e).items()}).float().cpu()
+                      for e in tqdm(ends, desc="caching T(s) of the dataset", leave=False)])
 
 
 if __name__ == "__main__":
@@ -279,7 +290,13 @@ if __name__ == "__main__":
     def inputs(ends):  # what the policy reads at the dataset steps `ends`
         if args.baseline == "mlp":
             return {"obs": torch.from_numpy(obs[ends.numpy()]).to(device)}
+        if features is not None:
+            return {"features": features[ends].to(device)}
         return {"window": {k: v.to(device) for k, v in windows(tokens, episode_start, ends).items()}}
+
+    # probing freezes the transformer: compute T(s) once per dataset step when that is cheaper than per batch
+    cache = args.baseline == "none" and args.finetune == "probe" and len(obs) < args.num_steps * args.batch_size
+    features = None
 
     # transitions with a known next state: all but the last step of time-limited episodes
     with np.load(path) as f:
@@ -314,6 +331,8 @@ if __name__ == "__main__":
             if args.baseline == "scratch":  # same architecture, random weights
                 encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
         policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
+        if cache and features is None:  # the same frozen weights for every seed
+            features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
         if encoder is not None:
             core = encoder.core if modality else encoder
             trainable = {"probe": [], "last-layer": list(core.blocks[-1].parameters()),

@@ -151,7 +151,29 @@ def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
     assert out["baseline"] == baseline
 
 
-@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"]])
+def test_cached_representations_match_the_training_windows(tiny_checkpoint, synthetic_data):
+    """Probing caches T(s) of every dataset step: row t must be the representation of the window ending at t."""
+    encoder, ckpt = D.load_checkpoint(str(tiny_checkpoint))
+    spec, tok = common.DOMAINS["hopper"], common.Tokenizer(**ckpt["tokenizer"])
+    with np.load(synthetic_data / "hopper.npz") as f:
+        obs, act, starts = f["observations"], f["actions"], f["episode_starts"]
+    tokens = torch.from_numpy(common.step_tokens(tok, obs, act))
+    first = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
+    policy = D.Policy(encoder, D.Args(checkpoint=str(tiny_checkpoint)), spec, obs.mean(0), obs.std(0) + 1e-3, causal=False)
+
+    def windows(ends):
+        return common.cut_windows(tokens, first, ends, "hopper", tok, ckpt["model_config"]["context_len"])
+
+    features = D.dataset_representations(policy, windows, len(obs), "cpu", batch_size=7)  # batches that cut episodes
+    assert features.shape == (len(obs), encoder.cfg.n_embd)
+    ends = torch.tensor([0, 1, 6, 59, 60, 61, 200, len(obs) - 1])
+    with torch.no_grad():
+        direct = policy.representation(windows(ends))
+        assert torch.allclose(features[ends], direct, atol=1e-5)
+        assert torch.allclose(policy(features=features[ends]), policy(window=windows(ends)), atol=1e-5)
+
+
+@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50"]])
 def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
     _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
     check_scores(out)
