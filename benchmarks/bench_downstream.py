@@ -4,7 +4,7 @@ Loop: `downstream_bc.rollout` (Brax step, DLPack hand-off, token history, window
 Bare: the same jitted batched Brax step alone, plus the same policy's forward on one fixed batch of
 windows of the same shape. The loop's overhead is loop time / (bare step + bare forward) - 1.
 
-    python benchmarks/bench_downstream.py --domain hopper --num-eval-envs 8
+    python benchmarks/bench_downstream.py --domain hopper --num-eval-envs 4
 """
 
 import argparse
@@ -21,8 +21,9 @@ import downstream_bc as D  # noqa: E402
 
 p = argparse.ArgumentParser()
 p.add_argument("--domain", default="hopper")
-p.add_argument("--num-eval-envs", type=int, default=8, help="per setting; 16 settings")
+p.add_argument("--num-eval-envs", type=int, default=4, help="per setting; 16 settings")
 p.add_argument("--steps", type=int, default=100)
+p.add_argument("--rounds", type=int, default=2, help="interleaved repetitions; the best time of each part counts")
 p.add_argument("--n-layer", type=int, default=4)
 p.add_argument("--n-embd", type=int, default=128)
 cli = p.parse_args()
@@ -45,29 +46,46 @@ def windows(tokens, first, ends):
     return common.cut_windows(tokens, first, ends, cli.domain, tok, 128)
 
 
-D.rollout(policy, reset, step, keep, 0, 3, spec, tok, windows, "cpu")  # compile and warm up
-t = time.perf_counter()
-D.rollout(policy, reset, step, keep, 0, cli.steps, spec, tok, windows, "cpu")
-loop = (time.perf_counter() - t) / cli.steps
+calls = []
 
-state = reset(jax.random.split(jax.random.PRNGKey(0), E))
-action = jax.numpy.zeros((E, spec.act_dim))
-jax.block_until_ready(step(state, action))
-t = time.perf_counter()
-for _ in range(cli.steps):
-    state = step(state, action)
-jax.block_until_ready(state)
-bare_env = (time.perf_counter() - t) / cli.steps
 
-steps_tok = torch.randint(0, 1024, (E * 200, spec.step_len))
-first = (torch.arange(E * 200) // 200) * 200
-fixed = windows(steps_tok, first, torch.arange(E) * 200 + 150)  # full 128-token windows
-with torch.no_grad():
+def counted(**kw):  # the rollout stops once every env has terminated: count the steps it really ran
+    calls.append({k: v.clone() for k, v in kw["window"].items()} if len(calls) == cli.steps // 2 else None)
+    return policy(**kw)
+
+
+def time_loop():
+    calls.clear()
+    t = time.perf_counter()
+    D.rollout(counted, reset, step, keep, 0, cli.steps, spec, tok, windows, "cpu")
+    return (time.perf_counter() - t) / len(calls)
+
+
+def time_env():
+    state = reset(jax.random.split(jax.random.PRNGKey(0), E))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (cli.steps, E, spec.act_dim), minval=-1.0, maxval=1.0)
+    state = jax.block_until_ready(step(step(state, actions[0]), actions[0]))  # the 2nd call compiles again (reset's state types)
+    t = time.perf_counter()
+    for i in range(cli.steps):  # blocking on every step, as the rollout does when it reads the observation
+        state = jax.block_until_ready(step(state, actions[i]))
+    return (time.perf_counter() - t) / cli.steps
+
+
+@torch.no_grad()
+def time_policy():
+    fixed = calls[cli.steps // 2]  # the windows the loop's policy read half-way through
     policy(window=fixed)
     t = time.perf_counter()
     for _ in range(cli.steps):
         policy(window=fixed)
-bare_policy = (time.perf_counter() - t) / cli.steps
+    return (time.perf_counter() - t) / cli.steps
+
+
+D.rollout(counted, reset, step, keep, 0, 3, spec, tok, windows, "cpu")  # compile and warm up
+rounds = [(time_loop(), time_env(), time_policy()) for _ in range(cli.rounds)]  # interleaved: the machine's load drifts
+for i, (lp, env, pol) in enumerate(rounds):
+    print(f"round {i}: loop {lp * 1e3:.1f} ms, bare Brax step {env * 1e3:.1f} ms, bare policy forward {pol * 1e3:.1f} ms")
+loop, bare_env, bare_policy = (min(r[i] for r in rounds) for i in range(3))
 print(f"device: cpu, {cli.domain}, {E} envs ({len(settings)} settings x {N}), policy on a {cli.n_layer}x{cli.n_embd} transformer")
 print(f"bare Brax step {bare_env * 1e3:.1f} ms + bare policy forward {bare_policy * 1e3:.1f} ms = {(bare_env + bare_policy) * 1e3:.1f} ms per step")
 print(f"rollout loop {loop * 1e3:.1f} ms per step ({E / loop:.0f} env steps/s): overhead {loop / (bare_env + bare_policy) - 1:+.1%}")
