@@ -10,6 +10,7 @@ its final validation loss (the same validation windows in both).
 """
 
 import argparse
+import importlib
 import json
 import os
 import subprocess
@@ -20,6 +21,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import common  # noqa: E402
 
 p = argparse.ArgumentParser()
 p.add_argument("--script", default="pasta_cbert")
@@ -29,17 +31,12 @@ p.add_argument("--steps", type=int, default=100)
 p.add_argument("--threads", type=int, default=os.cpu_count(), help="threads in all, split between the processes")
 cli = p.parse_args()
 
-import importlib  # noqa: E402
-
 module = importlib.import_module(cli.script)
 args = module.Args(data_dir=cli.data_dir)
-# the script sizes its run in epochs: take the epoch count that gives --steps steps
-import common  # noqa: E402
-
 tokenizer = common.Tokenizer()
 data = module.load_datasets(args, tokenizer)
 train_tokens = sum(len(d["train_ends"]) * common.DOMAINS[n].step_len for n, d in data.items())
-epochs = cli.steps * args.batch_size * args.context_len / train_tokens
+epochs = cli.steps * args.batch_size * args.context_len / train_tokens  # the scripts size a run in epochs
 common_args = ["--data-dir", cli.data_dir, "--epochs", f"{epochs:.6g}", "--eval-interval", "20", "--save-interval", "100000",
                "--wandb-mode", "disabled"]
 results = {}

@@ -44,9 +44,10 @@ tokenizer = common.Tokenizer()
 rng = np.random.default_rng(0)
 
 # ------------------------------------------------------------------------------ the synthetic store
-t0 = time.time()
+t0, store_tokens = time.time(), 0
 for name, spec in common.DOMAINS.items():
     n_steps = int(cli.tokens / len(common.DOMAINS) / spec.step_len)
+    store_tokens += n_steps * spec.step_len
     stem = os.path.join(cli.dir, name)
     placeholder = stem + ".npz"
     if not os.path.exists(placeholder):  # a real, tiny dataset of the domain: it only anchors the hash
@@ -71,14 +72,14 @@ for name, spec in common.DOMAINS.items():
     del episodes
     with open(stem + ".tokens.json", "w") as f:
         json.dump(meta, f)
-sizes = {n: os.path.getsize(os.path.join(cli.dir, f"{n}.tokens.npy")) // 2 for n in common.DOMAINS}
-print(f"store: {sum(sizes.values()) / 1e6:.0f}M tokens in {cli.dir} ({time.time() - t0:.0f} s to make)")
+print(f"store: {store_tokens / 1e6:.0f}M tokens in {cli.dir} ({time.time() - t0:.0f} s to make)")
 
 # ------------------------------------------------------------------------------ the sampler
 args = pasta_cbert.Args(data_dir=cli.dir)
 t0 = time.time()
 data = pasta_cbert.load_datasets(args, tokenizer)
 print(f"load_datasets: {time.time() - t0:.1f} s, {sum(len(d['train_ends']) for d in data.values()):,} training steps")
+train_tokens = sum(len(d["train_ends"]) * common.DOMAINS[n].step_len for n, d in data.items())  # as the script counts them
 gen = torch.Generator().manual_seed(0)
 sampler = {}
 for batch_size in (64, 4096):
@@ -91,7 +92,6 @@ for batch_size in (64, 4096):
 del data
 
 # ------------------------------------------------------------------------------ a pre-training run on it
-train_tokens = sum(sizes[n] for n in common.DOMAINS) * (1 - args.val_fraction)
 epochs = cli.steps * args.batch_size * args.context_len / train_tokens
 cmd = [sys.executable, os.path.join(ROOT, "pasta_cbert.py"), "--data-dir", cli.dir, "--epochs", f"{epochs:.3g}",
        "--eval-interval", "20", "--save-interval", "100000", "--wandb-mode", "disabled", "--exp-name", "bench_store"]
@@ -100,9 +100,9 @@ out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
 if out.returncode:
     raise SystemExit(out.stdout[-2000:] + out.stderr[-2000:])
 peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # KiB on Linux
-run_dir = [line.split("done: ")[1] for line in out.stdout.splitlines() if line.startswith("done: ")][0]
-records = [json.loads(line) for line in open(os.path.join(os.path.dirname(run_dir), "metrics.jsonl"))]
+ckpt = [line.split("done: ")[1] for line in out.stdout.splitlines() if line.startswith("done: ")][0]
+records = [json.loads(line) for line in open(os.path.join(os.path.dirname(ckpt), "metrics.jsonl"))]
 trainer = float(np.median([r["tokens_per_second"] for r in records[1:]] or [records[0]["tokens_per_second"]]))
-print(f"pasta_cbert.py on the store: {len(records) * 20} steps in {time.time() - t0:.0f} s, peak RSS {peak_gb:.2f} GB "
+print(f"pasta_cbert.py on the store: {records[-1]['step']} steps in {time.time() - t0:.0f} s, peak RSS {peak_gb:.2f} GB "
       f"(target < 3), training {trainer:,.0f} tokens/s")
 print(f"sampler / trainer at batch {args.batch_size}: {sampler[64] / trainer:.1f}x (target >= 10)")
