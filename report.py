@@ -34,13 +34,17 @@ class Args:
     """bootstrap resamples"""
     seed: int = 0
     """seed of the bootstrap"""
+    exp_prefix: str = ""
+    """only runs whose configured --exp-name starts with this (study.py: "study-"); empty: every run"""
 
 
-def load_runs(root: str):
+def load_runs(root: str, exp_prefix: str = ""):
     """(downstream score rows, zero-shot results): one row per (run, task, variant, seed)."""
     rows, zeroshot = [], []
     for path in sorted(glob.glob(os.path.join(root, "**", "scores.json"), recursive=True)):
         run = json.load(open(path))
+        if not run.get("args", {}).get("exp_name", "").startswith(exp_prefix):
+            continue
         pre = run.get("pretrain_domains") or []
         method = {"mlp": "mlp", "scratch": "scratch"}.get(run["baseline"], "pretrained")
         for s in run["scores"]:
@@ -49,19 +53,23 @@ def load_runs(root: str):
                              multi_domain=len(pre) > 1 if method == "pretrained" else None, task=s["task"], variant=s["variant"],
                              seed=s["seed"], score=s["score"], run=path))
     for path in sorted(glob.glob(os.path.join(root, "**", "zeroshot.json"), recursive=True)):
-        zeroshot.append(json.load(open(path)))
+        z = json.load(open(path))
+        if z.get("args", {}).get("exp_name", "").startswith(exp_prefix):
+            zeroshot.append(z)
     return rows, zeroshot
 
 
 def score_matrix(rows):
-    """(seeds, variants) matrix of the rows' scores, or None. Seeds missing for a variant are dropped,
-    keeping the seeds every variant has, so the matrix is rectangular as rliable needs."""
+    """(seeds, variants) matrix of the rows' scores, or None. A row of the matrix is one seed across every
+    variant (of every run in `rows`: a BC and a TD3-BC run of one method share their seeds); seeds missing
+    for a variant are dropped, keeping those every variant has, so the matrix is rectangular as rliable
+    needs. Two runs of one configuration with the same seed: the later one (by path) counts."""
     if not rows:
         return None
     variants = sorted({(r["domain"], r["algorithm"], r["task"], r["variant"]) for r in rows})
     by = {}
     for r in rows:
-        by.setdefault((r["domain"], r["algorithm"], r["task"], r["variant"]), {})[(r["run"], r["seed"])] = r["score"]
+        by.setdefault((r["domain"], r["algorithm"], r["task"], r["variant"]), {})[r["seed"]] = r["score"]
     seeds = sorted(set.intersection(*(set(v) for v in by.values())))
     if not seeds:
         return None
@@ -134,8 +142,9 @@ def figures(rows, zeroshot, out, reps, seed):
     from rliable import library as rly
 
     written = []
-    # 2a: IQM per objective, full fine-tuning, all domains and tasks
-    est = {o: estimate(m, "iqm", reps, seed) for o in OBJECTIVES if (m := score_matrix(select(rows, method="pretrained", objective=o, finetune="full"))) is not None}
+    # 2a: IQM per objective, multi-domain pre-training, full fine-tuning, all domains and tasks
+    est = {o: estimate(m, "iqm", reps, seed) for o in OBJECTIVES
+           if (m := score_matrix(select(rows, method="pretrained", objective=o, finetune="full", multi_domain=True))) is not None}
     if est:
         fig, ax = plt.subplots(figsize=(6, 3))
         names = list(est)
@@ -144,9 +153,11 @@ def figures(rows, zeroshot, out, reps, seed):
         ax.set_title("Figure 2a: pre-training objectives, full fine-tuning")
         fig.tight_layout(), fig.savefig(os.path.join(out, "fig2a_objectives.png"), dpi=100), plt.close(fig)
         written.append("fig2a_objectives.png")
-    # 2b: zero-shot errors per objective (modality prediction, MSE in mu-law space, mean over domains)
+    # 2b: zero-shot errors per objective (multi-domain models; modality prediction, MSE in mu-law space, mean over domains)
     zs = {}
     for z in zeroshot:
+        if len(z.get("pretrain_domains") or DOMAINS) < 2:
+            continue
         for key, r in z["results"].items():
             domain, task, form = key.split("/")
             if form == "modality":
@@ -164,13 +175,14 @@ def figures(rows, zeroshot, out, reps, seed):
         fig.suptitle("Figure 2b: zero-shot prediction"), fig.tight_layout()
         fig.savefig(os.path.join(out, "fig2b_zeroshot.png"), dpi=100), plt.close(fig)
         written.append("fig2b_zeroshot.png")
-    # 3a / 3b: performance profiles
+    # 3a / 3b: performance profiles of imitation learning (every BC task), C-BERT against the baselines
     taus = np.linspace(0.0, 1.5, 31)
-    for name, groups in (("fig3a_finetuning.png", {"full": dict(method="pretrained", finetune="full"), "last-layer": dict(method="pretrained", finetune="last-layer"),
-                                                    "probe": dict(method="pretrained", finetune="probe"), "raw MLP": dict(method="mlp")}),
-                         ("fig3b_pretraining.png", {"multi-domain": dict(method="pretrained", multi_domain=True), "single-domain": dict(method="pretrained", multi_domain=False),
+    bert = dict(method="pretrained", objective="c-bert")
+    for name, groups in (("fig3a_finetuning.png", {"full": bert | dict(finetune="full", multi_domain=True), "last-layer": bert | dict(finetune="last-layer", multi_domain=True),
+                                                    "probe": bert | dict(finetune="probe", multi_domain=True), "raw MLP": dict(method="mlp")}),
+                         ("fig3b_pretraining.png", {"multi-domain": bert | dict(finetune="full", multi_domain=True), "single-domain": bert | dict(finetune="full", multi_domain=False),
                                                      "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")})):
-        mats = {k: m for k, want in groups.items() if (m := score_matrix(select(rows, **want))) is not None}
+        mats = {k: m for k, want in groups.items() if (m := score_matrix(select(rows, algorithm="bc", **want))) is not None}
         if not mats:
             continue
         np.random.seed(seed)
@@ -224,7 +236,7 @@ if __name__ == "__main__":
             f.write(md)
         print(md + f"-> {os.path.join(args.out, 'datasets.md')}, {os.path.join(args.out, 'learning_curves.png')}")
         raise SystemExit(0)
-    rows, zeroshot = load_runs(args.runs)
+    rows, zeroshot = load_runs(args.runs, args.exp_prefix)
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
     os.makedirs(args.out, exist_ok=True)

@@ -27,8 +27,8 @@ PRETRAIN = {"c-gpt": "pasta_cgpt.py", "c-bert": "pasta_cbert.py", "c-mtm": "past
 class Args:
     scale: str = "demo"
     """demo (CPU-sized budgets) or paper (the paper's budgets)"""
-    domains: str = "hopper,halfcheetah"
-    """domains of the downstream tasks and single-domain pre-training (paper: all)"""
+    domains: str = "hopper"
+    """domains of the downstream tasks and single-domain pre-training (paper: all four)"""
     data_dir: str = "data/demo"
     """datasets for every step"""
     runs_dir: str = "runs"
@@ -40,7 +40,8 @@ class Args:
 
 
 BUDGETS = {
-    "demo": {"pretrain": [], "downstream": ["--num-steps", "500", "--num-eval-envs", "4", "--seeds", "2"], "zeroshot": ["--num-samples", "128"]},
+    "demo": {"pretrain": [], "downstream": ["--num-steps", "300", "--batch-size", "64", "--num-eval-envs", "2", "--seeds", "1"],
+             "zeroshot": ["--num-samples", "64"]},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
               "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"]},
 }
@@ -94,7 +95,7 @@ def plan(args: Args):
             run = find_run(args.runs_dir, exp)
             steps.append((f"{script[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", cmd,
                           "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo"))
-    steps.append(("report", [sys.executable, "report.py", "--runs", args.runs_dir, "--out", args.report_dir], "always"))
+    steps.append(("report", [sys.executable, "report.py", "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always"))
     return steps
 
 

@@ -11,11 +11,11 @@ from conftest import run_script
 
 
 def write_run(folder, name, algorithm, domain, baseline="none", finetune="full", objective="c-bert", tokenization="component",
-              pretrain=("halfcheetah", "hopper", "walker2d", "ant"), scores=None):
+              pretrain=("halfcheetah", "hopper", "walker2d", "ant"), scores=None, exp_name="study-x"):
     d = folder / name
     d.mkdir(parents=True)
     rows = [{"task": t, "variant": v, "seed": s, "score": float(x), "return": 0.0} for (t, v, s), x in scores.items()]
-    json.dump({"algorithm": algorithm, "domain": domain, "baseline": baseline, "finetune": finetune,
+    json.dump({"args": {"exp_name": exp_name}, "algorithm": algorithm, "domain": domain, "baseline": baseline, "finetune": finetune,
                "objective": None if baseline == "mlp" else objective, "tokenization": None if baseline == "mlp" else tokenization,
                "pretrain_domains": None if baseline == "mlp" else list(pretrain), "scores": rows}, open(d / "scores.json", "w"))
 
@@ -86,6 +86,23 @@ def test_report_script_writes_tables_and_figures(tmp_path):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     proc = run_script("report.py", "--runs", str(tmp_path / "empty"), cwd=tmp_path)
     assert proc.returncode != 0 and "no scores.json" in proc.stderr
+
+
+def test_runs_of_one_method_pool_by_seed_and_prefix_filters(tmp_path):
+    rng = np.random.default_rng(3)
+    bc = sensor_scores(rng, seeds=(1, 2))
+    td3 = {("standard", "standard", s): rng.uniform(0, 1) for s in (1, 2)}
+    write_run(tmp_path, "bc", "bc", "hopper", scores=bc)
+    write_run(tmp_path, "td3", "td3bc", "hopper", scores=td3)
+    write_run(tmp_path, "other", "bc", "hopper", scores=sensor_scores(rng, seeds=(1, 2)), exp_name="downstream_bc")
+    rows, _ = report.load_runs(str(tmp_path), "study-")
+    assert {r["run"].split("/")[-2] for r in rows} == {"bc", "td3"}  # the run with another --exp-name is left out
+    matrix = report.score_matrix(report.select(rows, objective="c-bert"))
+    columns = sorted({("hopper", "bc", t, v) for t, v, _ in bc} | {("hopper", "td3bc", "standard", "standard")})
+    both = bc | {(t + "/td3", v, s): x for (t, v, s), x in td3.items()}
+    direct = np.array([[both[(t if a == "bc" else t + "/td3", v, s)] for _, a, t, v in columns] for s in (1, 2)])
+    np.testing.assert_array_equal(matrix, direct)  # a BC run and a TD3-BC run make one matrix, seed by seed
+    assert len(report.load_runs(str(tmp_path))[0]) == 24 + 2 + 24  # no prefix: every run
 
 
 def test_dataset_report(synthetic_data, tmp_path):
