@@ -40,7 +40,7 @@ class Args:
 
 
 BUDGETS = {
-    "demo": {"pretrain": [], "downstream": ["--num-steps", "300", "--batch-size", "64", "--num-eval-envs", "2", "--seeds", "1"],
+    "demo": {"pretrain": [], "downstream": ["--num-steps", "200", "--batch-size", "64", "--num-eval-envs", "1", "--seeds", "2"],
              "zeroshot": ["--num-samples", "64"]},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
               "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"]},
