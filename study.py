@@ -17,7 +17,10 @@ import sys
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import tyro
+
+from common import DOMAINS
 
 PRETRAIN = {"c-gpt": "pasta_cgpt.py", "c-bert": "pasta_cbert.py", "c-mtm": "pasta_cmtm.py", "c-smart": "pasta_csmart.py",
             "mtm": "pasta_mtm.py", "smart": "pasta_smart.py"}
@@ -40,12 +43,21 @@ class Args:
 
 
 BUDGETS = {
-    "demo": {"pretrain": [], "downstream": ["--num-steps", "200", "--batch-size", "64", "--num-eval-envs", "1", "--seeds", "2"],
+    "demo": {"pretrain": ["--epochs", "2"], "downstream": ["--num-steps", "200", "--batch-size", "64", "--num-eval-envs", "1", "--seeds", "2"],
              "zeroshot": ["--num-samples", "64"]},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
               "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"]},
 }
 PAPER_STEPS = {"downstream_bc.py": ["--num-steps", "80000"], "downstream_td3bc.py": ["--num-steps", "140000"]}
+
+
+def matched_epochs(data_dir: str, domain: str, epochs: float) -> float:
+    """Epochs of one domain's data that give as many optimizer steps as `epochs` of all four domains:
+    single-domain pre-training gets the multi-domain model's compute, so Table 2 compares data, not budget."""
+    def tokens(d):
+        with np.load(os.path.join(data_dir, f"{d}.npz")) as f:
+            return json.loads(str(f["metadata"]))["num_transitions"] * DOMAINS[d].step_len
+    return round(epochs * sum(tokens(d) for d in DOMAINS) / tokens(domain), 2)
 
 
 def find_run(runs_dir: str, exp_name: str):
@@ -72,6 +84,8 @@ def plan(args: Args):
         run = find_run(args.runs_dir, exp)
         state = pretrain_state(run)
         cmd = [sys.executable, PRETRAIN[obj], "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, *b["pretrain"]]
+        if dom != "all" and os.path.exists(os.path.join(args.data_dir, f"{dom}.npz")):
+            cmd[cmd.index("--epochs") + 1] = str(matched_epochs(args.data_dir, dom, float(cmd[cmd.index("--epochs") + 1])))
         if state == "partial":
             cmd += ["--resume", os.path.join(run, "checkpoint.pt")]
         steps.append((f"pretrain {obj} on {dom}", cmd, state))

@@ -38,3 +38,19 @@ def test_dry_run_lists_and_skips(tmp_path):
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "29 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+
+
+def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
+    import numpy as np
+
+    import common
+
+    tokens = {}
+    for d in common.DOMAINS:
+        with np.load(synthetic_data / f"{d}.npz") as f:
+            tokens[d] = f["observations"].size + f["actions"].size  # one token per component
+    expected = 2.0 * sum(tokens.values()) / tokens["hopper"]
+    assert abs(study.matched_epochs(str(synthetic_data), "hopper", 2.0) - expected) < 0.01
+    steps = {n: c for n, c, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper"))}
+    single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
+    assert multi[multi.index("--epochs") + 1] == "2" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 2.0)
