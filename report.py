@@ -133,6 +133,28 @@ def tables(rows, reps, seed):
     return "\n".join(lines) + "\n"
 
 
+def zeroshot_table(zeroshot):
+    """Markdown of Figure 2b's numbers: modality-prediction MSE (mu-law space) per objective and task,
+    mean over domains of the per-domain means and CI bounds; the references on the same samples."""
+    cells = {}
+    for z in zeroshot:
+        if len(z.get("pretrain_domains") or DOMAINS) < 2:
+            continue
+        for key, r in z["results"].items():
+            _, task, form = key.split("/")
+            if form == "modality":
+                for name, res in (("model", z["objective"]), ("dataset_mean", "dataset mean"), ("copy_previous", "copy previous")):
+                    if name in r:
+                        cells.setdefault(res, {}).setdefault(task, []).append(r[name]["mse_mu_law"])
+    lines = ["## Figure 2b: zero-shot modality prediction, multi-domain models", "",
+             "MSE in mu-law space, mean over domains [mean of the per-domain 95% bootstrap bounds].", "",
+             "| Model | AP | FP | IP |", "| --- | --- | --- | --- |"]
+    for name in [o for o in OBJECTIVES if o in cells] + [r for r in ("dataset mean", "copy previous") if r in cells]:
+        row = [cell(tuple(np.mean([v[k] for v in cells[name][t]]) for k in ("mean", "ci_low", "ci_high"))) if t in cells[name] else "—" for t in ("AP", "FP", "IP")]
+        lines.append(f"| {name} | {' | '.join(row)} |")
+    return "\n".join(lines) + "\n"
+
+
 def figures(rows, zeroshot, out, reps, seed):
     """Figures 2a, 2b, 3a, 3b as PNG files; methods without runs are left out of a figure."""
     import matplotlib
@@ -162,6 +184,9 @@ def figures(rows, zeroshot, out, reps, seed):
             domain, task, form = key.split("/")
             if form == "modality":
                 zs.setdefault(z["objective"], {}).setdefault(task, []).append(r["model"]["mse_mu_law"])
+                for ref in ("dataset_mean", "copy_previous"):
+                    if ref in r:
+                        zs.setdefault(ref, {}).setdefault(task, []).append(r[ref]["mse_mu_law"])
     if zs:
         fig, axes = plt.subplots(1, 3, figsize=(10, 3))
         for ax, task in zip(axes, ("AP", "FP", "IP")):
@@ -170,8 +195,13 @@ def figures(rows, zeroshot, out, reps, seed):
             lo = [np.mean([v["ci_low"] for v in zs[o][task]]) for o in names]
             hi = [np.mean([v["ci_high"] for v in zs[o][task]]) for o in names]
             ax.bar(names, m, yerr=np.array([np.subtract(m, lo), np.subtract(hi, m)]), color="tab:orange")
+            for ref, style in (("dataset_mean", "--"), ("copy_previous", ":")):  # the references, same samples
+                if task in zs.get(ref, {}):
+                    ax.axhline(np.mean([v["mean"] for v in zs[ref][task]]), color="k", linestyle=style, label=ref.replace("_", " "))
             ax.set_title(f"{task} error"), ax.tick_params(axis="x", rotation=45)
         axes[0].set_ylabel("MSE, mu-law space (95% CI)")
+        if axes[0].get_legend_handles_labels()[0]:
+            axes[0].legend(fontsize=7)
         fig.suptitle("Figure 2b: zero-shot prediction"), fig.tight_layout()
         fig.savefig(os.path.join(out, "fig2b_zeroshot.png"), dpi=100), plt.close(fig)
         written.append("fig2b_zeroshot.png")
@@ -240,7 +270,7 @@ if __name__ == "__main__":
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
     os.makedirs(args.out, exist_ok=True)
-    md = tables(rows, args.reps, args.seed)
+    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "")
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
     written = figures(rows, zeroshot, args.out, args.reps, args.seed)

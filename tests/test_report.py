@@ -82,6 +82,7 @@ def test_report_script_writes_tables_and_figures(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = tmp_path / "out"
     assert (out / "tables.md").read_text().startswith("## Table 1")
+    assert "| c-bert | 0.100 [0.050, 0.200] | 0.100 [0.050, 0.200] | 0.100 [0.050, 0.200] |" in (out / "tables.md").read_text()
     for name in ("fig2a_objectives.png", "fig2b_zeroshot.png", "fig3a_finetuning.png", "fig3b_pretraining.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     proc = run_script("report.py", "--runs", str(tmp_path / "empty"), cwd=tmp_path)
@@ -103,6 +104,19 @@ def test_runs_of_one_method_pool_by_seed_and_prefix_filters(tmp_path):
     direct = np.array([[both[(t if a == "bc" else t + "/td3", v, s)] for _, a, t, v in columns] for s in (1, 2)])
     np.testing.assert_array_equal(matrix, direct)  # a BC run and a TD3-BC run make one matrix, seed by seed
     assert len(report.load_runs(str(tmp_path))[0]) == 24 + 2 + 24  # no prefix: every run
+
+
+def test_zeroshot_table_averages_domains_and_skips_single_domain_models():
+    def result(m):
+        return {"model": {"mse_mu_law": {"mean": m, "ci_low": m - 0.1, "ci_high": m + 0.1}},
+                "dataset_mean": {"mse_mu_law": {"mean": 1.0, "ci_low": 0.9, "ci_high": 1.1}}}
+    multi = {"objective": "c-gpt", "pretrain_domains": ["hopper", "ant"], "results": {"hopper/AP/modality": result(0.2), "ant/AP/modality": result(0.4),
+                                                                                      "ant/AP/component": result(9.0)}}
+    single = {"objective": "mtm", "pretrain_domains": ["hopper"], "results": {"hopper/AP/modality": result(0.5)}}
+    lines = report.zeroshot_table([multi, single]).splitlines()
+    assert "| c-gpt | 0.300 [0.200, 0.400] | — | — |" in lines  # mean over the two domains, component form left out
+    assert "| dataset mean | 1.000 [0.900, 1.100] | — | — |" in lines
+    assert not any(line.startswith("| mtm") for line in lines)  # a single-domain model is not in Figure 2b
 
 
 def test_dataset_report(synthetic_data, tmp_path):
