@@ -101,23 +101,24 @@ def best(rows, key, metric, reps, seed):
     return max(found, key=lambda x: x[0][0]) if found else (None, None)
 
 
-def cell(est):
-    return "—" if est is None else f"{est[0]:.3f} [{est[1]:.3f}, {est[2]:.3f}]"
+def cell(est, label=None):
+    """'mean [low, high]', the winning group's label after it where one was chosen; '—' for no runs."""
+    return "—" if est is None else f"{est[0]:.3f} [{est[1]:.3f}, {est[2]:.3f}]" + (f" ({', '.join(map(str, label))})" if label else "")
 
 
 def tables(rows, reps, seed):
     """Markdown of Tables 1 and 2 (means with 95% CIs; '—' where no run exists)."""
     lines = ["## Table 1: raw-observation MLP vs modality-level vs component-level tokenisation", "",
-             "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper.", "",
+             "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper, named after it.", "",
              "| Domain | Task | RL policy from raw obs | Modality-level | Component-level |", "| --- | --- | --- | --- | --- |"]
     for domain in DOMAINS:
         for task, (algorithm, kind) in TASKS.items():
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             mlp = score_matrix(select(sel, method="mlp"))
             n = len({r["variant"] for r in sel}) or {"sensor_failure": 11, "dynamics_change": 4}.get(kind, 1)
-            mod, _ = best(select(sel, method="pretrained", tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
-            comp, _ = best(select(sel, method="pretrained", tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
-            lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(mod)} | {cell(comp)} |")
+            mod = best(select(sel, method="pretrained", tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
+            comp = best(select(sel, method="pretrained", tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
+            lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} |")
     lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
               "| Domain | Task | Multi-domain | Single-domain | RL policy from raw obs | No pre-training |", "| --- | --- | --- | --- | --- | --- |"]
     for domain in DOMAINS:
@@ -125,11 +126,11 @@ def tables(rows, reps, seed):
             algorithm, kind = TASKS[task]
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             bert = select(sel, method="pretrained", objective="c-bert")
-            multi, _ = best(select(bert, multi_domain=True), ("finetune",), "mean", reps, seed)
-            single, _ = best(select(bert, multi_domain=False), ("finetune",), "mean", reps, seed)
+            multi = cell(*best(select(bert, multi_domain=True), ("finetune",), "mean", reps, seed))
+            single = cell(*best(select(bert, multi_domain=False), ("finetune",), "mean", reps, seed))
             others = [score_matrix(select(sel, method=m)) for m in ("mlp", "scratch")]
             others = [None if m is None else estimate(m, "mean", reps, seed) for m in others]
-            lines.append(f"| {domain} | {task} | {cell(multi)} | {cell(single)} | {cell(others[0])} | {cell(others[1])} |")
+            lines.append(f"| {domain} | {task} | {multi} | {single} | {cell(others[0])} | {cell(others[1])} |")
     return "\n".join(lines) + "\n"
 
 
