@@ -126,6 +126,8 @@ def tables(rows, reps, seed):
             algorithm, kind = TASKS[task]
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             bert = select(sel, method="pretrained", objective="c-bert")
+            common = {r["finetune"] for r in bert if r["multi_domain"]} & {r["finetune"] for r in bert if not r["multi_domain"]}
+            bert = [r for r in bert if not common or r["finetune"] in common]  # compare the two in the same fine-tuning modes
             multi = cell(*best(select(bert, multi_domain=True), ("finetune",), "mean", reps, seed))
             single = cell(*best(select(bert, multi_domain=False), ("finetune",), "mean", reps, seed))
             others = [score_matrix(select(sel, method=m)) for m in ("mlp", "scratch")]

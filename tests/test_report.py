@@ -89,6 +89,19 @@ def test_report_script_writes_tables_and_figures(tmp_path):
     assert proc.returncode != 0 and "no scores.json" in proc.stderr
 
 
+def test_table2_compares_multi_and_single_domain_in_the_same_fine_tuning_mode(tmp_path):
+    rng = np.random.default_rng(4)
+    full, probe, single = ({k: v * 0.3 for k, v in sensor_scores(rng).items()}, {k: v * 0.3 + 0.7 for k, v in sensor_scores(rng).items()},
+                           sensor_scores(rng))
+    write_run(tmp_path, "full", "bc", "ant", scores=full)
+    write_run(tmp_path, "probe", "bc", "ant", finetune="probe", scores=probe)  # better, but single-domain has no probe run
+    write_run(tmp_path, "single", "bc", "ant", pretrain=("ant",), scores=single)
+    rows, _ = report.load_runs(str(tmp_path))
+    t2 = next(line for line in report.tables(rows, 300, 0).splitlines() if line.startswith("| ant | Sensor failure |"))
+    multi_full = report.estimate(report.score_matrix(report.select(rows, finetune="full", multi_domain=True, task="sensor_failure")), "mean", 300, 0)
+    assert [c.strip() for c in t2.split("|")[1:-1]][2] == report.cell(multi_full, ("full",))
+
+
 def test_runs_of_one_method_pool_by_seed_and_prefix_filters(tmp_path):
     rng = np.random.default_rng(3)
     bc = sensor_scores(rng, seeds=(1, 2))
