@@ -136,25 +136,35 @@ def tables(rows, reps, seed):
     return "\n".join(lines) + "\n"
 
 
-def zeroshot_table(zeroshot):
-    """Markdown of Figure 2b's numbers: modality-prediction MSE (mu-law space) per objective and task,
-    mean over domains of the per-domain means and CI bounds; the references on the same samples."""
-    cells = {}
+REFERENCES = ("dataset mean", "copy previous")
+
+
+def zeroshot_errors(zeroshot):
+    """{objective or reference: {task: (mean, ci_low, ci_high)}} of the multi-domain models' modality
+    prediction (MSE in mu-law space): the mean over domains of the per-domain means and CI bounds; the
+    references (dataset mean, copy previous) on the same samples."""
+    found = {}
     for z in zeroshot:
         if len(z.get("pretrain_domains") or DOMAINS) < 2:
             continue
         for key, r in z["results"].items():
             _, task, form = key.split("/")
             if form == "modality":
-                for name, res in (("model", z["objective"]), ("dataset_mean", "dataset mean"), ("copy_previous", "copy previous")):
-                    if name in r:
-                        cells.setdefault(res, {}).setdefault(task, []).append(r[name]["mse_mu_law"])
+                for field, name in (("model", z["objective"]), *((ref.replace(" ", "_"), ref) for ref in REFERENCES)):
+                    if field in r:
+                        found.setdefault(name, {}).setdefault(task, []).append(r[field]["mse_mu_law"])
+    return {name: {task: tuple(float(np.mean([v[k] for v in ests])) for k in ("mean", "ci_low", "ci_high")) for task, ests in tasks.items()}
+            for name, tasks in found.items()}
+
+
+def zeroshot_table(zeroshot):
+    """Markdown of Figure 2b's numbers (`zeroshot_errors`)."""
+    errs = zeroshot_errors(zeroshot)
     lines = ["## Figure 2b: zero-shot modality prediction, multi-domain models", "",
              "MSE in mu-law space, mean over domains [mean of the per-domain 95% bootstrap bounds].", "",
              "| Model | AP | FP | IP |", "| --- | --- | --- | --- |"]
-    for name in [o for o in OBJECTIVES if o in cells] + [r for r in ("dataset mean", "copy previous") if r in cells]:
-        row = [cell(tuple(np.mean([v[k] for v in cells[name][t]]) for k in ("mean", "ci_low", "ci_high"))) if t in cells[name] else "—" for t in ("AP", "FP", "IP")]
-        lines.append(f"| {name} | {' | '.join(row)} |")
+    for name in [o for o in OBJECTIVES + REFERENCES if o in errs]:
+        lines.append(f"| {name} | {' | '.join(cell(errs[name].get(t)) for t in ('AP', 'FP', 'IP'))} |")
     return "\n".join(lines) + "\n"
 
 
@@ -178,29 +188,17 @@ def figures(rows, zeroshot, out, reps, seed):
         ax.set_title("Figure 2a: pre-training objectives, full fine-tuning")
         fig.tight_layout(), fig.savefig(os.path.join(out, "fig2a_objectives.png"), dpi=100), plt.close(fig)
         written.append("fig2a_objectives.png")
-    # 2b: zero-shot errors per objective (multi-domain models; modality prediction, MSE in mu-law space, mean over domains)
-    zs = {}
-    for z in zeroshot:
-        if len(z.get("pretrain_domains") or DOMAINS) < 2:
-            continue
-        for key, r in z["results"].items():
-            domain, task, form = key.split("/")
-            if form == "modality":
-                zs.setdefault(z["objective"], {}).setdefault(task, []).append(r["model"]["mse_mu_law"])
-                for ref in ("dataset_mean", "copy_previous"):
-                    if ref in r:
-                        zs.setdefault(ref, {}).setdefault(task, []).append(r[ref]["mse_mu_law"])
-    if zs:
+    # 2b: zero-shot errors per objective, the references as lines
+    errs = zeroshot_errors(zeroshot)
+    if errs:
         fig, axes = plt.subplots(1, 3, figsize=(10, 3))
         for ax, task in zip(axes, ("AP", "FP", "IP")):
-            names = [o for o in OBJECTIVES if task in zs.get(o, {})]
-            m = [np.mean([v["mean"] for v in zs[o][task]]) for o in names]
-            lo = [np.mean([v["ci_low"] for v in zs[o][task]]) for o in names]
-            hi = [np.mean([v["ci_high"] for v in zs[o][task]]) for o in names]
-            ax.bar(names, m, yerr=np.array([np.subtract(m, lo), np.subtract(hi, m)]), color="tab:orange")
-            for ref, style in (("dataset_mean", "--"), ("copy_previous", ":")):  # the references, same samples
-                if task in zs.get(ref, {}):
-                    ax.axhline(np.mean([v["mean"] for v in zs[ref][task]]), color="k", linestyle=style, label=ref.replace("_", " "))
+            names = [o for o in OBJECTIVES if task in errs.get(o, {})]
+            m, lo, hi = (np.array([errs[o][task][i] for o in names]) for i in range(3))
+            ax.bar(names, m, yerr=np.array([m - lo, hi - m]), color="tab:orange")
+            for ref, style in zip(REFERENCES, ("--", ":")):
+                if task in errs.get(ref, {}):
+                    ax.axhline(errs[ref][task][0], color="k", linestyle=style, label=ref)
             ax.set_title(f"{task} error"), ax.tick_params(axis="x", rotation=45)
         axes[0].set_ylabel("MSE, mu-law space (95% CI)")
         if axes[0].get_legend_handles_labels()[0]:
