@@ -32,10 +32,10 @@ class Args:
     """SAC agents (seeds) trained at once per domain (paper: 10)"""
     total_timesteps: int = 100_000
     """environment steps per agent (paper: 5,000,000)"""
-    num_envs: int = 16
+    num_envs: int = 64
     """parallel environments per agent"""
-    backend: str = "positional"
-    """Brax physics backend: positional (descends from the paper's Brax 0.0.15 'pbd'), spring, generalized or mjx"""
+    backend: str = "auto"
+    """Brax physics backend: positional (descends from the paper's Brax 0.0.15 'pbd'), spring, generalized, mjx, or auto (per domain: AUTO_BACKENDS)"""
     episode_length: int = 1000
     """time limit of an episode (paper: 1000)"""
     keep_fraction: float = 0.2
@@ -54,16 +54,22 @@ class Args:
     """units in each of the 2 hidden layers (ReLU)"""
     buffer_size: int = 1_000_000
     """replay buffer size per agent (must hold at least keep_fraction of total_timesteps)"""
-    updates_per_step: float = 1.0
-    """gradient steps per environment step of an agent (paper: 1)"""
+    updates_per_step: float = 0.25
+    """gradient steps per environment step of an agent (paper: 1; 0.25 with 64 envs learns about as much per CPU-second and collects 4x the data, README)"""
     learning_starts: int = 5_000
     """environment steps per agent with uniform random actions before learning starts"""
 
-    # outputs
-    num_eval_envs: int = 64
-    """rollouts per agent for the expert return, and rollouts for the random return"""
+    # evaluation, checkpoints, outputs
+    eval_interval: int = 51_200
+    """environment steps per agent between deterministic evaluations (the learning curve; the expert return averages those of the kept data's span)"""
+    num_eval_envs: int = 8
+    """rollouts per agent in each evaluation, and rollouts of each reference policy (zero action, uniform random)"""
     chunk_steps: int = 200
-    """iterations (one batched env step each) per compiled call: the granularity of logs and progress"""
+    """iterations (one batched env step each) per compiled call: the granularity of logs, progress and checkpoints"""
+    checkpoint_every: int = 5
+    """chunks between checkpoints (`<output-dir>/checkpoints/<domain>.npz`: learners, optimisers, replay buffer, env states, RNG, curves)"""
+    resume: bool = True
+    """continue from a domain's checkpoint when one exists (written with the same settings; --total-timesteps may grow)"""
     output_dir: str = "data/sac"
     """where the datasets go (the shipped demo dataset lives in data/demo and is never the default)"""
     overwrite: bool = False
@@ -76,22 +82,36 @@ class Args:
     """wandb entity (team)"""
 
 
+AUTO_BACKENDS = {"halfcheetah": "positional", "hopper": "mjx", "walker2d": "mjx", "ant": "positional"}
+"""--backend auto: MuJoCo's own physics (mjx) where positional makes standing still a local optimum SAC does not leave (README)"""
+# settings a checkpoint must share with the command that resumes it
+RESUME_KEYS = ("seed", "num_agents", "num_envs", "episode_length", "learning_rate", "gamma", "tau", "batch_size", "hidden_size",
+               "buffer_size", "updates_per_step", "learning_starts", "chunk_steps", "eval_interval", "num_eval_envs", "keep_fraction")
+
+
+def clearly_above(expert: float, references) -> bool:
+    """Does the expert return clearly beat every reference policy (at least 1.5x the best, and 100 above it)?"""
+    best = max(references)
+    return expert >= best + max(100.0, 0.5 * abs(best))
+
+
 def check_args(args: Args) -> list:
     try:
         domains = common.resolve_domains(args.domains)
     except ValueError as e:
         raise SystemExit(f"error: {e}")
-    for name in ("num_agents", "total_timesteps", "num_envs", "batch_size", "buffer_size", "num_eval_envs", "chunk_steps", "episode_length"):
+    for name in ("num_agents", "total_timesteps", "num_envs", "batch_size", "buffer_size", "num_eval_envs", "chunk_steps", "episode_length",
+                 "eval_interval", "checkpoint_every"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if not 0 < args.keep_fraction <= 1:
         raise SystemExit(f"error: --keep-fraction must be in (0, 1], got {args.keep_fraction}")
     if args.updates_per_step * args.num_envs < 0.5:
         raise SystemExit(f"error: --updates-per-step x --num-envs must be at least one update per iteration, got {args.updates_per_step}")
-    if args.backend not in ("positional", "spring", "generalized", "mjx"):
-        raise SystemExit(f"error: unknown --backend {args.backend!r}; valid: positional, spring, generalized, mjx")
-    if args.buffer_size < args.keep_fraction * args.total_timesteps + args.episode_length * args.num_envs:
-        raise SystemExit("error: --buffer-size must hold keep_fraction * total_timesteps plus one episode per env")
+    if args.backend not in ("auto", "positional", "spring", "generalized", "mjx"):
+        raise SystemExit(f"error: unknown --backend {args.backend!r}; valid: auto, positional, spring, generalized, mjx")
+    if args.buffer_size < args.keep_fraction * args.total_timesteps:
+        raise SystemExit("error: --buffer-size must hold keep_fraction * total_timesteps (the kept data is read from the replay buffer)")
     for d in domains:
         path = os.path.join(args.output_dir, f"{d}.npz")
         if os.path.exists(path) and not args.overwrite:
@@ -189,13 +209,14 @@ if __name__ == "__main__":
     summary = {}
     for domain in domains:
         spec = common.DOMAINS[domain]
+        backend = AUTO_BACKENDS[domain] if args.backend == "auto" else args.backend
         A, E, K, L = args.num_agents, args.num_envs, spec.obs_dim, spec.act_dim
         iterations = -(-args.total_timesteps // E)
         iterations = -(-iterations // args.chunk_steps) * args.chunk_steps  # whole chunks
-        cap = min(args.buffer_size // E, iterations)  # buffer rows; each row holds one step of every env
+        cap = max(1, args.buffer_size // E)  # buffer rows; each row holds one step of every env
         updates = int(round(args.updates_per_step * E))
         start_iter = -(-args.learning_starts // E)
-        env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=A * E, backend=args.backend)
+        env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=A * E, backend=backend)
         actor, critic = Actor(L, args.hidden_size), TwinCritic(args.hidden_size)
         adam = optax.adam(args.learning_rate)
 
@@ -240,8 +261,8 @@ if __name__ == "__main__":
             return new, jnp.stack([q_loss, pi_loss, alpha])
 
         def iteration(carry, it):
-            learner, buffer, env_state, first_state, ep_return, stats, key = carry
-            key, ka, kr, ku = jax.random.split(key, 4)
+            learner, buffer, env_state, ep_return, ep_length, stats, key = carry
+            key, ka, kr, ku, ks = jax.random.split(key, 5)
             obs = env_state.obs.reshape(A, E, K)
             policy_act, _ = jax.vmap(partial(sample_action, actor))(learner["actor"], obs, jax.random.split(ka, A))
             random_act = jax.random.uniform(kr, (A, E, L), minval=-1.0, maxval=1.0)
@@ -252,10 +273,11 @@ if __name__ == "__main__":
             step = dict(obs=obs, act=act, rew=nstate.reward.reshape(A, E), next_obs=nstate.obs.reshape(A, E, K),
                         term=(done * (1 - trunc)).reshape(A, E), done=done.reshape(A, E))
             buffer = {k: buffer[k].at[:, row].set(v.astype(buffer[k].dtype)) for k, v in step.items()}
-            ep_return = ep_return + nstate.reward
-            stats = stats + jnp.stack([(ep_return * done).reshape(A, E).sum(1), done.reshape(A, E).sum(1)], 1)  # (A, 2)
-            ep_return = ep_return * (1 - done)
-            env_state = tree_where(done > 0, first_state, nstate)
+            ep_return, ep_length = ep_return + nstate.reward, ep_length + 1
+            stats = stats + jnp.stack([(x * done).reshape(A, E).sum(1) for x in (ep_return, ep_length, jnp.ones_like(done))], 1)  # (A, 3)
+            ep_return, ep_length = ep_return * (1 - done), ep_length * (1 - done)
+            # every env that is done starts again from its own fresh random state
+            env_state = jax.lax.cond(done.any(), lambda: tree_where(done > 0, env.reset(ks), nstate), lambda: nstate)
             filled = jnp.minimum(it + 1, cap)
 
             def learn(learner):
@@ -266,16 +288,36 @@ if __name__ == "__main__":
                 return learner, losses.mean(0)
 
             learner, losses = jax.lax.cond(it >= start_iter, learn, lambda lr: (lr, jnp.zeros((A, 3))), learner)
-            return (learner, buffer, env_state, first_state, ep_return, stats, key), losses
+            return (learner, buffer, env_state, ep_return, ep_length, stats, key), losses
+
+        @partial(jax.jit, donate_argnums=(1,))
+        def train_chunk(learner, buffer, env_state, ep_return, ep_length, key, it0):
+            carry = (learner, buffer, env_state, ep_return, ep_length, jnp.zeros((A, 3)), key)
+            carry, losses = jax.lax.scan(iteration, carry, it0 + jnp.arange(args.chunk_steps))
+            learner, buffer, env_state, ep_return, ep_length, stats, key = carry
+            env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)  # strong types, as reset's: one compile, not two
+            return learner, buffer, env_state, ep_return, ep_length, key, stats, losses.mean(0)
+
+        # deterministic evaluation of every agent, beside the two reference policies: zero action and uniform random actions
+        n = args.num_eval_envs
+        eval_env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=(A + 2) * n, backend=backend)
 
         @jax.jit
-        def train_chunk(learner, buffer, env_state, ep_return, key, it0):
+        def evaluate(actor_params, key):
+            def step(carry):
+                state, total, length, alive, t, key = carry
+                key, ka = jax.random.split(key)
+                obs = state.obs.reshape(A + 2, n, K)
+                policy = jnp.tanh(jax.vmap(actor.apply)(actor_params, obs[:A])[0])
+                act = jnp.concatenate([policy, jnp.zeros((1, n, L)), jax.random.uniform(ka, (1, n, L), minval=-1.0, maxval=1.0)])
+                state = eval_env.step(state, act.reshape(-1, L))
+                total, length = total + jnp.where(alive > 0, state.reward, 0.0), length + alive
+                return state, total, length, alive * (1 - state.done), t + 1, key
+
             key, kr = jax.random.split(key)
-            first_state = env.reset(kr)  # fresh start states for the episodes that begin in this chunk
-            carry = (learner, buffer, env_state, first_state, ep_return, jnp.zeros((A, 2)), key)
-            carry, losses = jax.lax.scan(iteration, carry, it0 + jnp.arange(args.chunk_steps))
-            learner, buffer, env_state, _, ep_return, stats, key = carry
-            return learner, buffer, env_state, ep_return, key, stats, losses.mean(0)
+            init = (eval_env.reset(kr), jnp.zeros((A + 2) * n), jnp.zeros((A + 2) * n), jnp.ones((A + 2) * n), 0, key)
+            _, total, length, _, _, _ = jax.lax.while_loop(lambda c: (c[4] < args.episode_length) & (c[3].sum() > 0), step, init)
+            return total.reshape(A + 2, n), length.reshape(A + 2, n)
 
         key = jax.random.PRNGKey(args.seed)
         key, kenv = jax.random.split(key)
@@ -283,54 +325,70 @@ if __name__ == "__main__":
         shapes = dict(obs=K, act=L, rew=None, next_obs=K, term=None, done=None)
         buffer = {k: jnp.zeros((A, cap, E) + ((d,) if d else ()), jnp.bool_ if k == "done" else jnp.float32) for k, d in shapes.items()}
         env_state = env.reset(kenv)
-        ep_return = jnp.zeros(A * E)  # returns of the episodes under way
-        curve, t_start = [], time.time()
-        pbar = tqdm(range(0, iterations, args.chunk_steps), desc=f"{domain} SAC", unit="chunk")
+        ep_return, ep_length = jnp.zeros(A * E), jnp.zeros(A * E)  # returns and lengths of the episodes under way
+        curve, start_it, time_before = [], 0, 0.0  # curve: [env steps, per-agent, zero-action and random mean returns, same for lengths]
+        settings = {k: getattr(args, k) for k in RESUME_KEYS} | {"backend": backend}
+        ckpt_path = os.path.join(args.output_dir, "checkpoints", f"{domain}.npz")
+        if os.path.exists(ckpt_path) and args.resume:
+            with np.load(ckpt_path) as f:
+                info = json.loads(str(f["info"]))
+                changed = [k for k in settings if info["settings"].get(k) != settings[k]]
+                if changed:
+                    was = ", ".join(f"--{k.replace('_', '-')} {info['settings'].get(k)}" for k in changed)
+                    raise SystemExit(f"error: {ckpt_path} was written with other settings ({was}); "
+                                     "pass them again, or --no-resume to start afresh")
+                if info["it"] > iterations:
+                    raise SystemExit(f"error: {ckpt_path} is at {info['it'] * E} steps per agent, past --total-timesteps {args.total_timesteps}")
+                state = (learner, env_state, ep_return, ep_length, key)
+                leaves = [jnp.asarray(f[f"leaf_{i}"]) for i in range(len(jax.tree.leaves(state)))]
+                learner, env_state, ep_return, ep_length, key = jax.tree.unflatten(jax.tree.structure(state), leaves)
+                buffer = {k: v.at[:, : f[f"buffer_{k}"].shape[1]].set(f[f"buffer_{k}"]) for k, v in buffer.items()}
+            curve, start_it, time_before = info["curve"], info["it"], info["wall_time_s"]
+            print(f"{domain}: resuming from {ckpt_path} at {start_it * E:,} steps per agent")
+        t_start = time.time()
+        pbar = tqdm(range(start_it, iterations, args.chunk_steps), total=iterations // args.chunk_steps, initial=start_it // args.chunk_steps,
+                    desc=f"{domain} SAC ({backend})", unit="chunk")
         for it0 in pbar:
-            learner, buffer, env_state, ep_return, key, stats, losses = train_chunk(learner, buffer, env_state, ep_return, key, it0)
+            learner, buffer, env_state, ep_return, ep_length, key, stats, losses = train_chunk(learner, buffer, env_state, ep_return, ep_length, key, it0)
             stats, losses = np.asarray(stats), np.asarray(losses)
             if not np.isfinite(losses).all() or not np.isfinite(np.asarray(env_state.obs)).all():
                 raise SystemExit(f"error: NaN in the SAC learner ({domain}, after {(it0 + args.chunk_steps) * E} steps per agent); lower --learning-rate")
-            env_steps = (it0 + args.chunk_steps) * E
-            mean_return = np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan)
-            if stats[:, 1].any():
-                curve.append([env_steps, [None if np.isnan(r) else float(r) for r in mean_return]])
-            sps = env_steps * A / (time.time() - t_start)
-            pbar.set_postfix(ret=f"{np.nanmean(mean_return):.0f}" if stats[:, 1].any() else "-", steps=env_steps, sps=f"{sps:.0f}")
-            wandb.log({f"{domain}/episode_return": float(np.nanmean(mean_return)) if stats[:, 1].any() else None,
-                       f"{domain}/critic_loss": float(losses[:, 0].mean()), f"{domain}/actor_loss": float(losses[:, 1].mean()),
-                       f"{domain}/alpha": float(losses[:, 2].mean()), f"{domain}/steps_per_second": sps, f"{domain}/env_steps": env_steps})
-        train_time = time.time() - t_start
+            env_steps, last = (it0 + args.chunk_steps) * E, it0 + args.chunk_steps == iterations
+            log = {f"{domain}/critic_loss": float(losses[:, 0].mean()), f"{domain}/actor_loss": float(losses[:, 1].mean()),
+                   f"{domain}/alpha": float(losses[:, 2].mean()), f"{domain}/env_steps": env_steps,
+                   f"{domain}/steps_per_second": (env_steps - start_it * E) * A / (time.time() - t_start)}
+            if stats[:, 2].any():  # training episodes (stochastic policy) that ended in this chunk
+                log.update({f"{domain}/train_episode_return": float(stats[:, 0].sum() / stats[:, 2].sum()),
+                            f"{domain}/train_episode_length": float(stats[:, 1].sum() / stats[:, 2].sum())})
+            if last or env_steps // args.eval_interval > (env_steps - args.chunk_steps * E) // args.eval_interval:
+                returns, lengths = (np.asarray(x).mean(1) for x in evaluate(learner["actor"], jax.random.fold_in(jax.random.PRNGKey(args.seed + 10_000), env_steps)))
+                curve.append([env_steps, returns.tolist(), lengths.tolist()])
+                log.update({f"{domain}/eval_return": float(returns[:A].mean()), f"{domain}/eval_length": float(lengths[:A].mean()),
+                            f"{domain}/zero_action_return": float(returns[A]), f"{domain}/random_return": float(returns[A + 1])})
+                pbar.set_postfix(eval=f"{returns[:A].mean():.0f}", zero=f"{returns[A]:.0f}", steps=env_steps, sps=f"{log[f'{domain}/steps_per_second']:.0f}")
+            wandb.log(log)
+            if last or ((it0 - start_it) // args.chunk_steps + 1) % args.checkpoint_every == 0:
+                state = jax.tree.leaves((learner, env_state, ep_return, ep_length, key))
+                filled = min(it0 + args.chunk_steps, cap)
+                info = dict(it=it0 + args.chunk_steps, settings=settings, curve=curve, wall_time_s=time_before + time.time() - t_start)
+                os.makedirs(os.path.dirname(ckpt_path), exist_ok=True)
+                with open(ckpt_path + ".tmp", "wb") as f:  # write then rename: a checkpoint is whole or absent
+                    np.savez(f, info=np.array(json.dumps(info)), **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(state)},
+                             **{f"buffer_{k}": np.asarray(v[:, :filled]) for k, v in buffer.items()})
+                os.replace(ckpt_path + ".tmp", ckpt_path)
+        train_time = time_before + time.time() - t_start
 
-        # expert and random references: deterministic final policies, and uniform random actions
-        n = args.num_eval_envs
-        eval_env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=(A + 1) * n, backend=args.backend)
-
-        @jax.jit
-        def evaluate(actor_params, key):
-            key, kr = jax.random.split(key)
-
-            def step(carry, _):
-                state, total, alive, key = carry
-                key, ka = jax.random.split(key)
-                obs = state.obs.reshape(A + 1, n, K)
-                policy = jnp.tanh(jax.vmap(actor.apply)(actor_params, obs[:A])[0])
-                act = jnp.concatenate([policy, jax.random.uniform(ka, (1, n, L), minval=-1.0, maxval=1.0)])
-                state = eval_env.step(state, act.reshape(-1, L))
-                total = total + alive * state.reward
-                return (state, total, alive * (1 - state.done), key), None
-
-            init = (eval_env.reset(kr), jnp.zeros((A + 1) * n), jnp.ones((A + 1) * n), key)
-            (_, total, _, _), _ = jax.lax.scan(step, init, None, args.episode_length)
-            return total.reshape(A + 1, n)
-
-        eval_returns = np.asarray(evaluate(learner["actor"], jax.random.PRNGKey(args.seed + 10_000)))
-        expert, random_ret = eval_returns[:A], eval_returns[A]
+        # the expert: mean deterministic return of the evaluations made while the kept data was collected
+        steps_per_agent = iterations * E
+        kept_span = [c for c in curve if c[0] >= (1 - args.keep_fraction) * steps_per_agent] or curve[-1:]
+        expert_per_agent = np.mean([c[1][:A] for c in kept_span], 0)
+        zero_return, random_ret = float(np.mean([c[1][A] for c in curve])), float(np.mean([c[1][A + 1] for c in curve]))
 
         # the dataset: each agent's latest complete episodes, oldest first
         total_iters = iterations
-        t0 = max(0, total_iters - cap)  # global time of the oldest buffer row
-        order = (np.arange(cap) + total_iters) % cap  # ring -> time order (rows hold t0 .. total_iters-1)
+        filled = min(total_iters, cap)
+        t0 = total_iters - filled  # global time of the oldest buffer row
+        order = (np.arange(filled) + t0) % cap  # ring -> time order
         host = {k: np.asarray(v)[:, order] for k, v in buffer.items()}
         columns = {k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "episode_starts")}
         final_obs, ep_returns, ep_lengths, ep_agent = [], [], [], []
@@ -356,23 +414,34 @@ if __name__ == "__main__":
                     episode_lengths=np.array(ep_lengths, np.int64), episode_agents=np.array(ep_agent, np.int16))
         metadata = {
             "domain": domain, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names),
-            "brax_version": brax.__version__, "jax_version": jax.__version__, "backend": args.backend,
+            "brax_version": brax.__version__, "jax_version": jax.__version__, "backend": backend,
             "sac": {k: getattr(args, k) for k in ("learning_rate", "gamma", "tau", "batch_size", "hidden_size", "buffer_size", "updates_per_step", "learning_starts", "num_envs")},
-            "seeds": [args.seed + i for i in range(A)], "steps_per_agent": iterations * E, "keep_fraction": args.keep_fraction,
-            "episode_length": args.episode_length, "wall_time_s": round(time.time() - t_start, 1), "train_time_s": round(train_time, 1),
+            "seeds": [args.seed + i for i in range(A)], "steps_per_agent": steps_per_agent, "keep_fraction": args.keep_fraction,
+            "episode_length": args.episode_length, "wall_time_s": round(time_before + time.time() - t_start, 1),
+            "train_time_s": round(train_time, 1),
             "command": " ".join(["python"] + sys.argv), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "num_transitions": int(len(data["rewards"])), "num_episodes": len(ep_returns), "dataset_mean_return": float(np.mean(ep_returns)),
-            "expert_return": float(expert.mean()), "expert_return_per_agent": expert.mean(1).tolist(),
-            "random_return": float(random_ret.mean()), "num_eval_rollouts": n, "learning_curve": curve,
+            "num_transitions": int(len(data["rewards"])), "num_episodes": len(ep_returns),
+            "num_terminated_episodes": int(data["terminals"].sum()), "mean_episode_length": float(np.mean(ep_lengths)),
+            # a transition's episode return, averaged over transitions: short episodes do not outweigh long ones
+            "dataset_mean_return": float(np.average(ep_returns, weights=ep_lengths)), "dataset_mean_episode_return": float(np.mean(ep_returns)),
+            "expert_return": float(expert_per_agent.mean()), "expert_return_per_agent": expert_per_agent.tolist(),
+            "expert_eval_steps": [c[0] for c in kept_span], "expert_episode_length": float(np.mean([c[2][:A] for c in kept_span])),
+            "zero_action_return": zero_return, "random_return": random_ret, "num_eval_rollouts": n,
+            "learning_curve": curve,
         }
         path = os.path.join(args.output_dir, f"{domain}.npz")
         tmp = path + ".tmp"
         with open(tmp, "wb") as f:  # write then rename: an interrupted run leaves no half-written dataset
             np.savez_compressed(f, metadata=np.array(json.dumps(metadata)), **data)
         os.replace(tmp, path)
-        summary[domain] = {k: metadata[k] for k in ("num_transitions", "num_episodes", "dataset_mean_return", "expert_return", "random_return", "wall_time_s")}
+        os.remove(ckpt_path)  # the collection is finished; a new run of this command starts afresh
+        summary[domain] = {k: metadata[k] for k in ("num_transitions", "num_episodes", "dataset_mean_return", "expert_return", "zero_action_return",
+                                                    "random_return", "wall_time_s")}
         wandb.summary.update({f"{domain}/{k}": v for k, v in summary[domain].items()})
         print(f"{domain}: {json.dumps(summary[domain])} -> {path}")
+        if not clearly_above(metadata["expert_return"], [zero_return, random_ret]):
+            print(f"warning: {domain}: the expert return {metadata['expert_return']:.0f} is not clearly above the zero-action ({zero_return:.0f}) "
+                  f"and random ({random_ret:.0f}) returns; raise --total-timesteps", file=sys.stderr)
 
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

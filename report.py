@@ -230,28 +230,37 @@ def figures(rows, zeroshot, out, reps, seed):
 
 
 def dataset_report(folder: str, out: str):
-    """Markdown table of each dataset's statistics and a PNG of the SAC agents' learning curves."""
+    """Markdown table of each dataset's statistics beside its references, and a PNG of the SAC agents' learning curves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lines = ["| domain | transitions | episodes | mean dataset return | expert return | random return | agents x steps | backend | wall time |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for domain in DOMAINS:
-        path = os.path.join(folder, f"{domain}.npz")
-        if not os.path.exists(path):
-            continue
+    lines = ["| domain | transitions | episodes (ended by termination) | mean episode length | dataset mean return | expert return | "
+             "zero-action return | random return | agents x steps | backend | wall time |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    paths = [(d, os.path.join(folder, f"{d}.npz")) for d in DOMAINS if os.path.exists(os.path.join(folder, f"{d}.npz"))]
+    fig, axes = plt.subplots(1, len(paths), figsize=(4 * len(paths), 3.5), squeeze=False)
+    for ax, (domain, path) in zip(axes[0], paths):
         with np.load(path) as f:
             m = json.loads(str(f["metadata"]))
-        lines.append(f"| {domain} | {m['num_transitions']:,} | {m['num_episodes']} | {m['dataset_mean_return']:.0f} | {m['expert_return']:.0f} | "
-                     f"{m['random_return']:.0f} | {len(m['seeds'])} x {m['steps_per_agent']:,} | {m['backend']} | {m['wall_time_s'] / 60:.0f} min |")
-        steps = [c[0] for c in m["learning_curve"]]
-        mean = [np.nanmean([np.nan if r is None else r for r in c[1]]) for c in m["learning_curve"]]
-        ax.plot(steps, mean, marker=".", label=f"{domain} (expert {m['expert_return']:.0f})")
-    ax.set_xlabel("environment steps per agent"), ax.set_ylabel("training episode return (mean over agents)"), ax.legend()
-    ax.set_title(f"SAC learning curves, {folder}")
+            lengths, terminated = f["episode_lengths"], int(f["terminals"].sum())
+        zero = m.get("zero_action_return")
+        lines.append(f"| {domain} | {m['num_transitions']:,} | {m['num_episodes']} ({terminated}) | {lengths.mean():.0f} | {m['dataset_mean_return']:.0f} | "
+                     f"{m['expert_return']:.0f} | {'-' if zero is None else f'{zero:.0f}'} | {m['random_return']:.0f} | "
+                     f"{len(m['seeds'])} x {m['steps_per_agent']:,} | {m['backend']} | {m['wall_time_s'] / 60:.0f} min |")
+        A = len(m["seeds"])
+        curve = m["learning_curve"]  # [env steps, returns of the A agents then zero action and random, their lengths]
+        steps = np.array([c[0] for c in curve])
+        returns = np.array([[np.nan if r is None else r for r in c[1][:A]] for c in curve], dtype=float)
+        for a in range(A):
+            ax.plot(steps, returns[:, a], color="C0", alpha=0.35, lw=1)
+        ax.plot(steps, np.nanmean(returns, 1), color="C0", marker=".", label=f"SAC, mean of {A} (expert {m['expert_return']:.0f})")
+        for ref, color in (("zero_action_return", "C3"), ("random_return", "C7")):
+            if m.get(ref) is not None:
+                ax.axhline(m[ref], color=color, ls="--", lw=1, label=f"{ref.replace('_return', '').replace('_', '-')} {m[ref]:.0f}")
+        ax.set_title(f"{domain} ({m['backend']})"), ax.set_xlabel("environment steps per agent"), ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("deterministic evaluation return")
     os.makedirs(out, exist_ok=True)
     fig.tight_layout(), fig.savefig(os.path.join(out, "learning_curves.png"), dpi=100), plt.close(fig)
     return "\n".join(lines) + "\n"

@@ -2,13 +2,15 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
-from collect_sac import select_latest, split_episodes
+from collect_sac import clearly_above, select_latest, split_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -40,12 +42,21 @@ def test_split_episodes():
     assert split_episodes(np.zeros(5, bool), t0=0) == []
 
 
+def test_clearly_above():
+    assert clearly_above(2100, [1000, 100]) and not clearly_above(1400, [1000, 100])  # hopper standing still returns about 1000
+    assert clearly_above(150, [0, -100]) and not clearly_above(90, [0, -100])  # halfcheetah: 100 above a reference near 0
+
+
+# a tiny run: 4 chunks of 50 iterations x 8 envs, evaluated every second chunk (positional: the fastest to compile)
+TINY = ["--domains", "hopper", "--backend", "positional", "--num-agents", "2", "--total-timesteps", "1600", "--num-envs", "8",
+        "--learning-starts", "400", "--episode-length", "100", "--chunk-steps", "50", "--num-eval-envs", "4", "--buffer-size", "4000",
+        "--eval-interval", "800", "--wandb-mode", "disabled"]
+
+
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("sac")
-    argv = ["--domains", "hopper", "--num-agents", "2", "--total-timesteps", "1600", "--num-envs", "8", "--learning-starts", "400",
-            "--episode-length", "100", "--chunk-steps", "50", "--num-eval-envs", "4", "--output-dir", str(out), "--wandb-mode", "disabled"]
-    proc = run_script(*argv, cwd=str(out))
+    proc = run_script(*TINY, "--output-dir", str(out), cwd=str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc
 
@@ -55,7 +66,7 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     d = np.load(out / "hopper.npz")
     meta = json.loads(str(d["metadata"]))
     for key in ("brax_version", "backend", "sac", "seeds", "steps_per_agent", "wall_time_s", "command", "obs_names", "act_names",
-                "expert_return", "random_return", "learning_curve", "num_transitions", "num_episodes", "dataset_mean_return"):
+                "expert_return", "random_return", "zero_action_return", "learning_curve", "num_transitions", "num_episodes", "dataset_mean_return"):
         assert key in meta, key
     assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 1600 and meta["backend"] == "positional"
     assert len(meta["obs_names"]) == 11 and len(meta["act_names"]) == 3
@@ -76,6 +87,46 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     # each agent keeps at least keep_fraction of its 1600 transitions
     for a in (0, 1):
         assert d["episode_lengths"][d["episode_agents"] == a].sum() >= 0.2 * 1600
+    # every episode starts from its own fresh reset (a reset drawn once per chunk repeats start states)
+    assert len(np.unique(d["observations"][starts], axis=0)) == len(starts)
+    # the learning curve: a deterministic evaluation every 800 steps, agents then the two references
+    assert [c[0] for c in meta["learning_curve"]] == [800, 1600]
+    assert all(len(c[1]) == len(c[2]) == 4 for c in meta["learning_curve"])
+    assert meta["expert_eval_steps"] == [1600]  # the evaluations within the kept data's span (the last 20%)
+    np.testing.assert_allclose(meta["expert_return"], np.mean(meta["learning_curve"][-1][1][:2]), rtol=1e-6)
+    np.testing.assert_allclose(meta["zero_action_return"], np.mean([c[1][2] for c in meta["learning_curve"]]), rtol=1e-6)
+    np.testing.assert_allclose(meta["dataset_mean_return"], np.average(d["episode_returns"], weights=d["episode_lengths"]), rtol=1e-5)
+    assert not (out / "checkpoints" / "hopper.npz").exists()  # a finished collection leaves no checkpoint
+
+
+def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path):
+    """Kill a run right after its first checkpoint; the same command continues it to the uninterrupted run's very result."""
+    reference, _ = tiny_dataset
+    argv = [sys.executable, os.path.join(ROOT, "collect_sac.py"), *TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "1"]
+    ckpt = tmp_path / "checkpoints" / "hopper.npz"
+    proc = subprocess.Popen(argv, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL and ckpt.exists(), proc.stderr.read()[-3000:]
+    assert not (tmp_path / "hopper.npz").exists()
+    with np.load(ckpt) as f:
+        info = json.loads(str(f["info"]))
+    assert 50 <= info["it"] < 200 and all(c[0] <= info["it"] * 8 for c in info["curve"])  # stopped after a chunk, before the end
+    # resuming with other settings is refused in one line
+    other = subprocess.run([*argv[:-2], "--num-envs", "4"], cwd=str(tmp_path), capture_output=True, text=True)
+    assert other.returncode != 0 and "was written with other settings (--num-envs 8)" in other.stderr and "Traceback" not in other.stderr
+    done = subprocess.run(argv, cwd=str(tmp_path), capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0 and f"resuming from {ckpt} at {info['it'] * 8:,} steps" in done.stdout, done.stderr[-3000:]
+    a, b = np.load(reference / "hopper.npz"), np.load(tmp_path / "hopper.npz")
+    meta_a, meta_b = json.loads(str(a["metadata"])), json.loads(str(b["metadata"]))
+    assert meta_b["steps_per_agent"] == 1600 and meta_b["learning_curve"] == meta_a["learning_curve"]  # continued, not restarted
+    for k in a.files:
+        if k != "metadata":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not ckpt.exists()
 
 
 def test_existing_output_is_refused(tiny_dataset):
