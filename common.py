@@ -129,8 +129,8 @@ class Tokenizer:
 
     def encode(self, values, name: str = "values"):
         """Real values -> int64 bins in [0, num_bins). NaN or inf raises ValueError naming `name`."""
-        if isinstance(values, torch.Tensor):
-            x = values if values.is_floating_point() else values.float()
+        if isinstance(values, torch.Tensor):  # float64, as numpy below: the same input gives the same bins on both paths
+            x = values.double()
             bad = int((~torch.isfinite(x)).sum())
         else:
             x = np.asarray(values, dtype=np.float64)
@@ -323,7 +323,7 @@ class TransformerConfig:
     num_components: int = MAX_STEP_LEN + 1  # component index 0 is ENV / PAD
     dropout: float = 0.0
     rope_base: float = 10000.0
-    modality_head_dim: int = 64  # ModalityTransformer only: features per component before the bin layer
+    modality_head_dim: int = 32  # ModalityTransformer only: features per component before the bin layer
 
 
 def rotary(x, base: float):
@@ -375,7 +375,7 @@ class Transformer(nn.Module):
     tokens: padded keys are never attended to, so padding cannot change real positions.
     """
 
-    def __init__(self, cfg: TransformerConfig):
+    def __init__(self, cfg: TransformerConfig, with_head: bool = True):
         super().__init__()
         self.cfg = cfg
         self.tok_emb = nn.Embedding(cfg.vocab_size, cfg.n_embd)
@@ -383,7 +383,7 @@ class Transformer(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(cfg.n_embd)
-        self.head = nn.Linear(cfg.n_embd, cfg.num_bins)
+        self.head = nn.Linear(cfg.n_embd, cfg.num_bins) if with_head else None  # the modality level has its own heads
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2: scale the residual projections by depth
             if name.endswith("attn.proj.weight") or name.endswith("mlp.2.weight"):
@@ -438,7 +438,7 @@ class ModalityTransformer(nn.Module):
         super().__init__()
         self.cfg, self.domains = cfg, list(domains)
         D, H = cfg.n_embd, cfg.modality_head_dim
-        self.core = Transformer(cfg)
+        self.core = Transformer(cfg, with_head=False)
         self.mask_emb = nn.Parameter(0.02 * torch.randn(D))
         dims = {f"{d}_{kind}": n for d in self.domains for kind, n in (("state", DOMAINS[d].obs_dim), ("action", DOMAINS[d].act_dim))}
         self.encoders = nn.ModuleDict({k: nn.Linear(n, D) for k, n in dims.items()})

@@ -180,7 +180,7 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = torch.Generator().manual_seed(args.seed + 1000 * rank)  # batches and masks, per process
+    gen = torch.Generator()  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
@@ -262,9 +262,10 @@ if __name__ == "__main__":
             lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            gen.manual_seed(int(np.random.SeedSequence([args.seed, rank, step]).generate_state(1)[0]))
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
-                terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
+                terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
                 loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,8 +1,12 @@
 """C-MTM pre-training (PASTA): component-level tokens, MTM's masking, bidirectional attention.
 
-Each window masks its state and action tokens at random with a ratio drawn in [0, 0.6], and also masks
-a random number of its last tokens (at least one, at most one state + action of the domain), so some
-predictions rest on the past alone; the model predicts the bins of every masked token.
+Each window masks its state and action tokens at random with a ratio drawn in [0, 0.6], plus MTM's
+autoregressive tail at the component level: MTM draws a step and a modality (state 0.2, action 0.8) and
+masks everything from there on; here the cut falls on a random component of that state or action, and
+the tail is clipped to the paper's maximum, the last state + action. A cut at the last step's action
+(absent: windows end on s_t) masks nothing, so the last state stays visible in part of the windows, as in
+MTM. As in MTM's code the loss covers every state and action token (`--loss masked`: the masked ones);
+validation scores the masked tokens.
 
     python pasta_cmtm.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_cmtm.py --domains all
@@ -52,6 +56,10 @@ class Args:
     # objective
     max_mask_ratio: float = 0.6
     """random masking ratio drawn per window in [0, max_mask_ratio] (paper: 0.6)"""
+    state_weight: float = 0.2
+    """probability that the autoregressive cut falls on a state rather than an action (MTM: 0.2 states, 0.1 returns, 0.7 actions; no returns here)"""
+    loss: str = "all"
+    """tokens in the training loss: all (MTM's code) or masked"""
 
     # optimisation
     learning_rate: float = 3e-4
@@ -142,26 +150,37 @@ def marginal_log_probs(data, tokenizer):
 
 
 def mtm_masks(batch, tokenizer, args, gen):
-    """Masked positions: random components at a per-window ratio, plus a random tail of the window."""
+    """Masked positions: random components at a per-window ratio, plus MTM's autoregressive tail."""
     tokens, kinds, length = batch["tokens"], batch["kinds"], batch["length"]
     B, T = tokens.shape
     candidates = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # never ENV or PAD
     ratio = torch.rand(B, 1, generator=gen) * args.max_mask_ratio
     masked = candidates & (torch.rand(B, T, generator=gen) < ratio)
-    step_len = torch.tensor([common.DOMAINS[d].step_len for d in common.DOMAINS])[tokens[:, 0] - tokenizer.num_bins - 1]
-    tail = (torch.rand(B, generator=gen) * torch.minimum(step_len, length - 1)).long() + 1  # 1 .. one state + action
-    pos = torch.arange(T)
-    masked |= candidates & (pos >= (length - tail)[:, None]) & (pos < length[:, None])
+    domain = tokens[:, 0] - tokenizer.num_bins - 1
+    K = torch.tensor([d.obs_dim for d in common.DOMAINS.values()])[domain]
+    L = torch.tensor([d.act_dim for d in common.DOMAINS.values()])[domain]
+    # MTM's cut: a step g steps before t, then its state or its action; a random component of it here
+    g = (torch.rand(B, generator=gen) * ((length - 2) // (K + L) + 1)).long()  # 0 .. steps in the window - 1
+    state = torch.rand(B, generator=gen) < args.state_weight
+    j = torch.rand(B, generator=gen)
+    # s_{t-g} starts at length - K - g (K + L), a_{t-g} right after it; a_t (g = 0) lies past the window: no tail
+    cut = torch.where(state, length - K - g * (K + L) + (j * K).long(), length - g * (K + L) + (j * L).long())
+    cut = torch.maximum(cut, torch.clamp(length - K - L, min=1))  # at most the last state + action (paper)
+    masked |= candidates & (torch.arange(T) >= cut[:, None])
     return torch.where(masked, tokenizer.mask_token, tokens), masked
 
 
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
+    if args.loss not in ("all", "masked"):
+        raise SystemExit(f"error: unknown --loss {args.loss!r}; valid: all, masked")
     inputs, masked = mtm_masks(batch, tokenizer, args, gen)
     device = next(model.parameters()).device
     hidden = model(inputs.to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=False)  # (B, T, D)
     domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
+    if args.loss == "all" and model.training:  # MTM's loss: every state and action token (validation: the masked ones)
+        masked = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
     return [(head(hidden[masked.to(device, non_blocking=True)]), batch["tokens"][masked].to(device, non_blocking=True), batch["components"][masked], domain[masked])]
 
 
@@ -194,7 +213,7 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = torch.Generator().manual_seed(args.seed + 1000 * rank)  # batches and masks, per process
+    gen = torch.Generator()  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
@@ -276,9 +295,10 @@ if __name__ == "__main__":
             lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            gen.manual_seed(int(np.random.SeedSequence([args.seed, rank, step]).generate_state(1)[0]))
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
-                terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
+                terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
                 loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -3,8 +3,11 @@
 The loss is the mean of three masked predictions, each masking a random fraction of a modality's
 components instead of the whole modality: forward dynamics (components of the last state), inverse
 dynamics (components of the action before it, the states around it visible) and random masked hindsight
-control (components of up to k actions and k' states, with SMART's curriculum growing k and k'). Each
-window of a batch serves one of the three, so a step costs what the other objectives' steps cost.
+control (components of exactly k actions and k' states, SMART's curriculum growing k and k'). As in
+SMART, every window serves all three terms (three forward passes a step); `--no-every-term` lets each
+window serve one of them, a third of the compute. Forward and inverse dynamics are predicted at the
+window's last transition only (SMART predicts them at every step under causal attention; with
+bidirectional attention an inner step would see the states after it; README, "Implementation notes").
 
     python pasta_csmart.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_csmart.py --domains all
@@ -52,6 +55,8 @@ class Args:
     """tokens per window (paper: 128)"""
 
     # objective: the curriculum on k, k' follows SMART; the three losses have equal weight
+    every_term: bool = True
+    """every window serves all three terms, one forward pass each, as in SMART; --no-every-term: each window serves one (a third of the compute)"""
 
     # optimisation
     learning_rate: float = 3e-4
@@ -148,12 +153,16 @@ def curriculum(progress: float, groups):
     return k, torch.clamp(torch.minimum(groups // 2, k), min=1)
 
 
-def fraction_of(selected, gen):
-    """Keep a random fraction in (0, 1] of each window's selected positions, at least one where any."""
+def fraction_of(selected, in_group, gen):
+    """Keep a random fraction in (0, 1] of each window's selected positions, and at least one (a random one) of
+    each step that has any: a masked step stays masked, partly. in_group: (B, T, G), position t is in step g."""
     B, T = selected.shape
-    keep = selected & (torch.rand(B, T, generator=gen) < 1.0 - torch.rand(B, 1, generator=gen))
-    first = selected.float().argmax(1)
-    keep[torch.arange(B), first] |= selected[torch.arange(B), first]
+    score = torch.rand(B, T, generator=gen)
+    keep = selected & (score < 1.0 - torch.rand(B, 1, generator=gen))
+    per_step = (in_group & selected[:, :, None])  # (B, T, G)
+    forced = score[:, :, None].masked_fill(~per_step, 2.0).argmin(1)  # (B, G): uniform among the step's selected
+    has = per_step.any(1)
+    keep[torch.arange(B)[:, None].expand_as(forced)[has], forced[has]] = True
     return keep
 
 
@@ -165,38 +174,45 @@ def smart_masks(batch, progress, tokenizer, gen):
     is_state, is_action = kinds == common.KIND_STATE, kinds == common.KIND_ACTION
     # group g, counted from the end of the window, holds s_{t-g} and the action a_{t-g-1} before it
     group = (length[:, None] - 1 - torch.arange(T)) // step_len[:, None]  # (B, T); negative on padding
-    forward = fraction_of(is_state & (group == 0), gen)
-    inverse = fraction_of(is_action & (group == 0), gen)
     groups = (length - 2) // step_len + 1  # steps in each window, the first possibly cut
-    k, k_obs = curriculum(progress, groups)
     G = int(groups.max())
-    exists = torch.arange(G) < groups[:, None]
+    in_group = (group[:, :, None] == torch.arange(G)) & (group >= 0)[:, :, None]  # (B, T, G)
+    forward = fraction_of(is_state & (group == 0), in_group, gen)
+    inverse = fraction_of(is_action & (group == 0), in_group, gen)
+    k, k_obs = curriculum(progress, groups)
+    has_action = (in_group & is_action[:, :, None]).any(1)  # (B, G): the cut oldest step or an episode's first may have none
+    inner_state = (in_group & is_state[:, :, None]).any(1) & (torch.arange(G) > 0) & (torch.arange(G) < groups[:, None] - 1)
 
-    def pick(n):  # n[b] random steps of window b, as a (B, T) mask
-        chosen = torch.rand(B, G, generator=gen).masked_fill(~exists, 2.0).argsort(1).argsort(1) < n[:, None]  # (B, G)
+    def pick(n, allowed):  # exactly min(n[b], allowed steps) random steps of window b among `allowed` (B, G), as a (B, T) mask
+        rank = torch.rand(B, G, generator=gen).masked_fill(~allowed, 2.0).argsort(1).argsort(1)
+        chosen = (rank < n[:, None]) & allowed  # (B, G)
         return torch.gather(chosen, 1, group.clamp(0, G - 1)) & (group >= 0)
 
-    hindsight_act = fraction_of(is_action & pick(1 + (torch.rand(B, generator=gen) * k).long()), gen)
-    hindsight_obs = fraction_of(is_state & pick((torch.rand(B, generator=gen) * (k_obs + 1)).long()), gen)
+    # SMART masks exactly k actions and k' states (not the first or last state), under its curriculum
+    hindsight_act = fraction_of(is_action & pick(k, has_action), in_group, gen)
+    hindsight_obs = fraction_of(is_state & pick(k_obs, inner_state), in_group, gen)
     return [(forward, forward), (inverse, inverse), (hindsight_act | hindsight_obs, hindsight_act)]
 
 
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    # each window serves one of the three terms (rows b, b+3, ... the same one), so a step costs one pass
-    term = torch.arange(len(batch["tokens"])) % 3
     patterns = smart_masks(batch, progress, tokenizer, gen)
-    masked = torch.stack([m for m, _ in patterns])[term, torch.arange(len(term))]  # (B, T): the row's own pattern
-    inputs = torch.where(masked, tokenizer.mask_token, batch["tokens"])
+    B = len(batch["tokens"])
+    if args.every_term:  # SMART: every window in each term; the batch three times over, one pattern each, in one pass
+        masked = torch.cat([m for m, _ in patterns])  # (3B, T)
+        predict = [torch.cat([p if j == i else torch.zeros_like(p) for j in range(3)]) for i, (_, p) in enumerate(patterns)]
+        batch = {k: torch.cat([v] * 3) for k, v in batch.items()}
+    else:  # each window serves one term (rows b, b+3, ... the same one), so a step costs a third
+        term = torch.arange(B) % 3
+        masked = torch.stack([m for m, _ in patterns])[term, torch.arange(B)]  # (B, T): the row's own pattern
+        predict = [p & (term == i)[:, None] for i, (_, p) in enumerate(patterns)]
     device = next(model.parameters()).device
+    inputs = torch.where(masked, tokenizer.mask_token, batch["tokens"])
     hidden = model(inputs.to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=False)  # (B, T, D)
     domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    terms = []
-    for i, (_, predicted) in enumerate(patterns):
-        predicted = predicted & (term == i)[:, None]
-        terms.append((head(hidden[predicted.to(device, non_blocking=True)]), batch["tokens"][predicted].to(device, non_blocking=True), batch["components"][predicted], domain[predicted]))
-    return terms
+    return [(head(hidden[p.to(device, non_blocking=True)]), batch["tokens"][p].to(device, non_blocking=True), batch["components"][p], domain[p]) for p in predict]
+
 
 # ---------------------------------------------------------------------------------------------- training
 
@@ -227,7 +243,7 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = torch.Generator().manual_seed(args.seed + 1000 * rank)  # batches and masks, per process
+    gen = torch.Generator()  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
@@ -309,9 +325,10 @@ if __name__ == "__main__":
             lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            gen.manual_seed(int(np.random.SeedSequence([args.seed, rank, step]).generate_state(1)[0]))
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
-                terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
+                terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
                 loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,8 +1,11 @@
 """MTM pre-training, the modality-level baseline (PASTA): one token per state and per action, MTM's masking.
 
 Whole modality tokens are masked at random with a ratio drawn per window in [0, 0.6], plus MTM's
-autoregressive mask: from a random token of the window on, that token's modality and everything after
-it is masked. The model predicts every component of every masked token (cross-entropy over 1024 bins).
+autoregressive mask: a random step, then its state (probability 0.2) or its action (0.8), is masked with
+everything after it; a cut at the last step's action (absent: windows end on s_t) masks nothing, so the
+last state stays visible in part of the windows, as in MTM. As in MTM's code the loss covers every
+component of every state and action token (`--loss masked`: the masked ones); validation scores the
+masked tokens (cross-entropy over 1024 bins).
 
     python pasta_mtm.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_mtm.py --domains all
@@ -54,6 +57,10 @@ class Args:
     # objective
     max_mask_ratio: float = 0.6
     """random masking ratio drawn per window in [0, max_mask_ratio] (paper: 0.6)"""
+    state_weight: float = 0.2
+    """probability that the autoregressive cut falls on a state rather than an action (MTM: 0.2 states, 0.1 returns, 0.7 actions; no returns here)"""
+    loss: str = "all"
+    """tokens in the training loss: all (MTM's code) or masked"""
 
     # optimisation
     learning_rate: float = 3e-4
@@ -146,23 +153,30 @@ def marginal_log_probs(data, tokenizer):
 
 
 def mtm_masks(batch, tokenizer, args, gen):
-    """Masked modality tokens: random ones at a per-window ratio, plus everything from a random token on."""
+    """Masked modality tokens: random ones at a per-window ratio, plus MTM's autoregressive tail."""
     kinds, length = batch["kinds"], batch["length"]
     B, T = kinds.shape
     candidates = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # never ENV or PAD
     ratio = torch.rand(B, 1, generator=gen) * args.max_mask_ratio
     masked = candidates & (torch.rand(B, T, generator=gen) < ratio)
-    start = 1 + (torch.rand(B, generator=gen) * (length - 1)).long()  # a token of the window, 1 .. length - 1
+    # MTM's cut: a random step p, then its state s_p (position 2p + 1) or its action a_p (2p + 2; a_t lies past the window)
+    p = (torch.rand(B, generator=gen) * (length // 2)).long()  # 0 .. steps in the window - 1
+    start = 2 * p + 1 + (torch.rand(B, generator=gen) >= args.state_weight).long()
     masked |= candidates & (torch.arange(T) >= start[:, None])
     return masked
 
 
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
+    if args.loss not in ("all", "masked"):
+        raise SystemExit(f"error: unknown --loss {args.loss!r}; valid: all, masked")
     masked = mtm_masks(batch, tokenizer, args, gen)
+    predicted = masked
+    if args.loss == "all" and model.training:  # MTM's loss: every state and action token (validation: the masked ones)
+        predicted = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
     device = next(model.parameters()).device
     on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    hidden, terms = model(on_device, masked.to(device, non_blocking=True), causal=False, predict=[masked.to(device, non_blocking=True)])  # hidden (B, T, D)
+    hidden, terms = model(on_device, masked.to(device, non_blocking=True), causal=False, predict=[predicted.to(device, non_blocking=True)])  # hidden (B, T, D)
     return terms
 
 
@@ -195,7 +209,7 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = torch.Generator().manual_seed(args.seed + 1000 * rank)  # batches and masks, per process
+    gen = torch.Generator()  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
@@ -277,9 +291,10 @@ if __name__ == "__main__":
             lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            gen.manual_seed(int(np.random.SeedSequence([args.seed, rank, step]).generate_state(1)[0]))
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
-                terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
+                terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
                 loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,9 +1,11 @@
 """SMART pre-training, the modality-level baseline (PASTA): one token per state and per action, SMART's objectives.
 
 The loss is the mean of three masked predictions on whole modality tokens: forward dynamics (the last
-state), inverse dynamics (the action before it) and random masked hindsight control (up to k actions and
-k' states masked, the actions predicted, with SMART's curriculum growing k and k'). Each window of a batch
-serves one of the three, so a step costs what the other objectives' steps cost.
+state), inverse dynamics (the action before it) and random masked hindsight control (exactly k actions
+and k' states masked, the actions predicted, SMART's curriculum growing k and k'). As in SMART, every
+window serves all three terms (three forward passes a step); `--no-every-term` lets each window serve one
+of them, a third of the compute. Forward and inverse dynamics are predicted at the window's last
+transition only (SMART predicts them at every step under causal attention; README, "Implementation notes").
 
     python pasta_smart.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_smart.py --domains all
@@ -53,6 +55,8 @@ class Args:
     """steps before s_t in a window; 0: those a component-level window of context_len tokens reaches into (hopper 9, halfcheetah 5, walker2d 5, ant 3)"""
 
     # objective: the curriculum on k, k' follows SMART; the three losses have equal weight
+    every_term: bool = True
+    """every window serves all three terms, one forward pass each, as in SMART; --no-every-term: each window serves one (a third of the compute)"""
 
     # optimisation
     learning_rate: float = 3e-4
@@ -160,25 +164,31 @@ def smart_masks(batch, progress, tokenizer, gen):
     inverse = (pos == (length - 2)[:, None]) & (kinds == common.KIND_ACTION)  # a_{t-1}, where the window has it
     k, k_obs = curriculum(progress, length // 2)  # length // 2 states in each window
 
-    def pick(n, kind):  # n[b] random tokens of `kind` in window b
-        scores = torch.rand(B, T, generator=gen).masked_fill(kinds != kind, 2.0)
-        return (scores.argsort(1).argsort(1) < n[:, None]) & (kinds == kind)
+    def pick(n, allowed):  # exactly min(n[b], allowed tokens) random tokens of window b among `allowed` (B, T)
+        scores = torch.rand(B, T, generator=gen).masked_fill(~allowed, 2.0)
+        return (scores.argsort(1).argsort(1) < n[:, None]) & allowed
 
-    hindsight_act = pick(1 + (torch.rand(B, generator=gen) * k).long(), common.KIND_ACTION)
-    hindsight_obs = pick((torch.rand(B, generator=gen) * (k_obs + 1)).long(), common.KIND_STATE)
+    # SMART masks exactly k actions and k' states (not the first or last state), under its curriculum
+    hindsight_act = pick(k, kinds == common.KIND_ACTION)
+    hindsight_obs = pick(k_obs, (kinds == common.KIND_STATE) & (pos > 1) & (pos < (length - 1)[:, None]))
     return [(forward, forward), (inverse, inverse), (hindsight_act | hindsight_obs, hindsight_act)]
 
 
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    # each window serves one of the three terms (rows b, b+3, ... the same one), so a step costs one pass
-    term = torch.arange(len(batch["tokens"])) % 3
     patterns = smart_masks(batch, progress, tokenizer, gen)
-    masked = torch.stack([m for m, _ in patterns])[term, torch.arange(len(term))]  # (B, T): the row's own pattern
+    B = len(batch["tokens"])
+    if args.every_term:  # SMART: every window in each term; the batch three times over, one pattern each, in one pass
+        masked = torch.cat([m for m, _ in patterns])  # (3B, T)
+        predict = [torch.cat([p if j == i else torch.zeros_like(p) for j in range(3)]) for i, (_, p) in enumerate(patterns)]
+        batch = {k: torch.cat([v] * 3) for k, v in batch.items()}
+    else:  # each window serves one term (rows b, b+3, ... the same one), so a step costs a third
+        term = torch.arange(B) % 3
+        masked = torch.stack([m for m, _ in patterns])[term, torch.arange(B)]  # (B, T): the row's own pattern
+        predict = [p & (term == i)[:, None] for i, (_, p) in enumerate(patterns)]
     device = next(model.parameters()).device
     on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    predict = [(predicted & (term == i)[:, None]).to(device, non_blocking=True) for i, (_, predicted) in enumerate(patterns)]
-    hidden, terms = model(on_device, masked.to(device, non_blocking=True), causal=False, predict=predict)  # hidden (B, T, D)
+    hidden, terms = model(on_device, masked.to(device, non_blocking=True), causal=False, predict=[p.to(device, non_blocking=True) for p in predict])  # hidden (B, T, D)
     return terms
 
 
@@ -211,7 +221,7 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = torch.Generator().manual_seed(args.seed + 1000 * rank)  # batches and masks, per process
+    gen = torch.Generator()  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
@@ -293,9 +303,10 @@ if __name__ == "__main__":
             lr *= 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            gen.manual_seed(int(np.random.SeedSequence([args.seed, rank, step]).generate_state(1)[0]))
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
-                terms = objective(model, batch, step / total_steps, tokenizer, args, gen)
+                terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
                 loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

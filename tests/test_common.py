@@ -75,6 +75,16 @@ def test_torch_and_numpy_agree():
     assert tok.encode(torch.zeros(3, dtype=torch.float32)).dtype == torch.int64
 
 
+def test_float32_input_gives_the_same_bins_on_both_paths():
+    # the dataset is tokenised through numpy, rollouts through torch: float32 values must land in the same bins
+    tok = Tokenizer()
+    x = np.random.default_rng(0).normal(0, 3, 2_000_000).astype(np.float32)
+    np.testing.assert_array_equal(tok.encode(torch.from_numpy(x)).numpy(), tok.encode(x))
+    edges = tok.inverse_mu_law(np.linspace(-1, 1, tok.num_bins + 1)).astype(np.float32)  # values at the bin edges, rounded to float32
+    near = np.concatenate([np.nextafter(edges, -np.inf), edges, np.nextafter(edges, np.inf)]).astype(np.float32)
+    np.testing.assert_array_equal(tok.encode(torch.from_numpy(near)).numpy(), tok.encode(near))
+
+
 def test_decode_error_within_half_a_bin_in_mu_law_space():
     tok = Tokenizer()
     x = np.concatenate([random_magnitudes(20000, seed=2), [0.0, 255.9, -255.9]])

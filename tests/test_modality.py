@@ -90,32 +90,67 @@ def test_encoders_and_heads_round_trip_every_domain():
 
 def test_mtm_masks():
     batch, tok = mixed_batch(256)
-    args = pasta_mtm.Args(max_mask_ratio=0.0)
-    masked = pasta_mtm.mtm_masks(batch, tok, args, torch.Generator().manual_seed(0))
+    length, pos = batch["length"], torch.arange(batch["kinds"].shape[1])
     candidates = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
-    assert not (masked & ~candidates).any() and masked.sum(1).min() >= 1
-    # with no random masking, the mask is a suffix of the window: from one token on, everything
-    for b in range(len(masked)):
-        idx = masked[b].nonzero().flatten()
-        assert idx.tolist() == list(range(int(idx[0]), int(batch["length"][b])))
+    steps = (length // 2).float()
+    starts = []
+    for seed in range(32):
+        masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(max_mask_ratio=0.0), torch.Generator().manual_seed(seed))
+        assert not (masked & ~candidates).any()
+        # with no random masking, the mask is a suffix of the window: everything from MTM's cut on
+        start = torch.where(masked.any(1), masked.float().argmax(1), length)
+        assert torch.equal(masked, candidates & (pos >= start[:, None]))
+        starts.append(start)
+    start = torch.stack(starts)  # (draws, B)
+    # MTM's draw: a step uniform among the window's, then its state (0.2) or its action (0.8, the last step's is absent)
+    assert abs((start == length).float().mean() - (0.8 / steps).mean()) < 0.01  # nothing masked: s_t visible
+    on_state = (start < length) & (start % 2 == 1)
+    assert abs(on_state.float().mean() - 0.2) < 0.01
+    assert abs((start == length - 1).float().mean() - (0.2 / steps).mean()) < 0.01  # s_t alone
     masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(), torch.Generator().manual_seed(1))
     assert masked.float().sum() > 0
+
+
+def test_mtm_loss_covers_every_token_in_training():
+    batch, tok = mixed_batch(16)
+    model = common.ModalityTransformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32), list(common.DOMAINS))
+    real = ((batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION))
+    (_, train_targets, _, _), = pasta_mtm.objective(model.train(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
+    (_, val_targets, _, _), = pasta_mtm.objective(model.eval(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
+    masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
+    components = lambda m: sum(int((m & (batch["kinds"] == kind) & (batch["tokens"][:, :1] == tok.env_token(d))).sum()) * n
+                               for d, s in common.DOMAINS.items() for kind, n in ((common.KIND_STATE, s.obs_dim), (common.KIND_ACTION, s.act_dim)))
+    assert len(train_targets) == components(real) and len(val_targets) == components(masked) < len(train_targets)
 
 
 def test_smart_masks_and_curriculum():
     batch, tok = mixed_batch(256)
     length, kinds = batch["length"], batch["kinds"]
     pos = torch.arange(kinds.shape[1])
-    (fm, fp), (im, ip), (hm, hp) = pasta_smart.smart_masks(batch, 0.0, tok, torch.Generator().manual_seed(0))
-    assert torch.equal(fm, pos == (length - 1)[:, None])  # the last state, s_t
-    assert torch.equal(im, (pos == (length - 2)[:, None]) & (length >= 4)[:, None])  # a_{t-1}
-    assert not (hp & (kinds != common.KIND_ACTION)).any() and hp.sum(1).max() == 1  # k = 1 at the start
-    (_, _), (_, _), (_, hp_late) = pasta_smart.smart_masks(batch, 1.0, tok, torch.Generator().manual_seed(0))
-    assert hp_late.sum(1).max() > 1
+    for progress in (0.0, 0.5, 0.999):
+        (fm, fp), (im, ip), (hm, hp) = pasta_smart.smart_masks(batch, progress, tok, torch.Generator().manual_seed(0))
+        assert torch.equal(fm, pos == (length - 1)[:, None])  # the last state, s_t
+        assert torch.equal(im, (pos == (length - 2)[:, None]) & (length >= 4)[:, None])  # a_{t-1}
+        assert not (hp & (kinds != common.KIND_ACTION)).any()
+        # SMART's counts, exactly: k actions (all, if fewer) and k' states, neither the first (position 1) nor s_t
+        k, k_obs = pasta_smart.curriculum(progress, length // 2)
+        actions = (kinds == common.KIND_ACTION).sum(1)
+        assert torch.equal(hp.sum(1), torch.minimum(k, actions))
+        states = hm & (kinds == common.KIND_STATE)
+        assert torch.equal(states.sum(1), torch.minimum(k_obs, torch.clamp(length // 2 - 2, min=0)))
+        assert not states[:, 1].any() and not states[torch.arange(len(length)), length - 1].any()
+    assert hp.sum(1).max() > 1
     groups = torch.tensor([1, 3, 10])
     ks = [pasta_smart.curriculum(p, groups) for p in np.linspace(0, 1, 21)]
     assert all((a[0] <= b[0]).all() and (a[1] <= b[1]).all() for a, b in zip(ks, ks[1:]))
     assert torch.equal(ks[-1][0], groups) and torch.equal(ks[-1][1], torch.tensor([1, 1, 5]))
+
+
+def test_paper_configuration_is_under_7m_parameters_at_both_levels():
+    cfg = common.TransformerConfig()  # 10 layers, 8 heads, width 256, context 128
+    assert common.Transformer(cfg).num_parameters() < 7_000_000
+    modality = common.ModalityTransformer(cfg, list(common.DOMAINS))
+    assert modality.num_parameters() < 7_000_000 and modality.core.head is None  # no unused 1024-way head
 
 
 @pytest.mark.parametrize("script", ["pasta_mtm.py", "pasta_smart.py"])

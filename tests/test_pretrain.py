@@ -2,8 +2,10 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -57,19 +59,49 @@ def test_cbert_mask_statistics():
 # ----------------------------------------------------------------------------------------------- C-MTM
 
 
-def test_cmtm_tail_is_at_most_one_state_and_action():
+def layout(batch, tok):
+    """Per window: state and action sizes K, L of its domain and its number of steps (the first possibly cut)."""
+    dom = batch["tokens"][:, 0] - tok.num_bins - 1
+    K = torch.tensor([d.obs_dim for d in common.DOMAINS.values()])[dom]
+    L = torch.tensor([d.act_dim for d in common.DOMAINS.values()])[dom]
+    return K, L, (batch["length"] - 2) // (K + L) + 1
+
+
+def test_cmtm_tail_follows_mtms_cut():
+    """With no random masking, the mask is a suffix of at most the last state + action, cut where MTM's draw of a
+    step and a modality falls: nothing masked (a cut at the absent a_t) with probability 0.8 / steps."""
     batch, tok = mixed_windows(1024)
-    args = pasta_cmtm.Args(max_mask_ratio=0.0)  # only the tail is masked
-    inputs, masked = pasta_cmtm.mtm_masks(batch, tok, args, torch.Generator().manual_seed(0))
-    step_len = torch.tensor([common.DOMAINS[d].step_len for d in common.DOMAINS])[batch["tokens"][:, 0] - tok.num_bins - 1]
-    n = masked.sum(1)
-    assert (n >= 1).all() and (n <= step_len).all()
-    assert (n == step_len).any() and (n == 1).any()  # the whole range is drawn
-    pos = torch.arange(masked.shape[1])
-    # the masked tokens are exactly the last n real tokens
-    expected = (pos >= (batch["length"] - n)[:, None]) & (pos < batch["length"][:, None])
-    assert torch.equal(masked, expected)
-    assert (inputs[masked] == tok.mask_token).all() and (inputs[~masked] == batch["tokens"][~masked]).all()
+    K, L, G = layout(batch, tok)
+    length, pos = batch["length"], torch.arange(batch["tokens"].shape[1])
+    n = []
+    for seed in range(16):
+        inputs, masked = pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(max_mask_ratio=0.0), torch.Generator().manual_seed(seed))
+        count = masked.sum(1)
+        assert torch.equal(masked, (pos >= (length - count)[:, None]) & (pos < length[:, None]))  # a suffix of real tokens
+        assert (count <= torch.minimum(K + L, length - 1)).all()
+        assert (inputs[masked] == tok.mask_token).all() and (inputs[~masked] == batch["tokens"][~masked]).all()
+        n.append(count)
+    n = torch.stack(n).float()  # (draws, B)
+    assert abs((n == 0).float().mean() - (0.8 / G).mean()) < 0.01  # the last state stays visible
+    assert abs(((n >= 1) & (n <= K)).float().mean() - (0.2 / G).mean()) < 0.01  # cut inside s_t: its state was drawn
+    assert (n == (K + L)).any() and ((n > K) & (n < K + L)).any()  # cuts inside a_{t-1} too
+    # with the random masking on as well, the last state is visible in about 0.8 / steps x (1 - E[ratio]) of the windows
+    last = torch.stack([pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(s))[1][torch.arange(len(length)), length - 1]
+                        for s in range(16)])
+    assert abs((~last).float().mean() - 0.7 * (0.8 / G).float().mean()) < 0.015 and (~last).any()
+
+
+def test_cmtm_loss_covers_every_token_in_training_and_masked_tokens_in_validation():
+    batch, tok = mixed_windows(64)
+    model = common.Transformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32))
+    real = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
+    (_, targets, _, _), = pasta_cmtm.objective(model.train(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
+    assert len(targets) == real.sum()
+    (_, targets, _, _), = pasta_cmtm.objective(model.eval(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
+    _, masked = pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
+    assert len(targets) == masked.sum() < real.sum()
+    (_, targets, _, _), = pasta_cmtm.objective(model.train(), batch, 0.0, tok, pasta_cmtm.Args(loss="masked"), torch.Generator().manual_seed(0))
+    assert len(targets) == masked.sum()
 
 
 def test_cmtm_random_ratio_in_range():
@@ -106,25 +138,43 @@ def test_csmart_curriculum_monotone_and_bounded():
 def test_csmart_masks():
     batch, tok = mixed_windows(1024)
     kinds, length = batch["kinds"], batch["length"]
-    step_len = torch.tensor([common.DOMAINS[d].step_len for d in common.DOMAINS])[batch["tokens"][:, 0] - tok.num_bins - 1]
-    obs_dim = torch.tensor([common.DOMAINS[d].obs_dim for d in common.DOMAINS])[batch["tokens"][:, 0] - tok.num_bins - 1]
+    K, L, G = layout(batch, tok)
     pos = torch.arange(kinds.shape[1])
-    last_state = (pos >= (length - obs_dim)[:, None]) & (pos < length[:, None])
-    last_action = (pos >= (length - step_len)[:, None]) & (pos < (length - obs_dim)[:, None]) & (kinds == common.KIND_ACTION)
-    for progress in (0.0, 0.5, 1.0):
+    last_state = (pos >= (length - K)[:, None]) & (pos < length[:, None])
+    last_action = (pos >= (length - K - L)[:, None]) & (pos < (length - K)[:, None]) & (kinds == common.KIND_ACTION)
+    group = (length[:, None] - 1 - pos) // (K + L)[:, None]
+    for progress in (0.0, 0.5, 0.999):
         (fm, fp), (im, ip), (hm, hp) = pasta_csmart.smart_masks(batch, progress, tok, torch.Generator().manual_seed(2))
         assert torch.equal(fm, fp) and not (fm & ~last_state).any() and (fm.sum(1) >= 1).all()
-        assert not (im & ~last_action).any() and (im.sum(1) >= 1)[length > obs_dim + 1].all()
+        assert not (im & ~last_action).any() and (im.sum(1) >= 1)[length > K + 1].all()
         assert not (hp & (kinds != common.KIND_ACTION)).any() and not (hm & ~((kinds == 2) | (kinds == 3))).any()
-        frac = fm.sum(1).float() / obs_dim
+        frac = fm.sum(1).float() / K
         assert frac.min() < 0.3 and frac.max() == 1.0  # a random fraction of the state, not always all of it
-    # early in training (k = 1) hindsight control masks actions of one step only
-    (_, _), (_, _), (_, hp) = pasta_csmart.smart_masks(batch, 0.0, tok, torch.Generator().manual_seed(3))
-    group = (length[:, None] - 1 - pos) // step_len[:, None]
-    for b in range(64):
-        assert len(set(group[b][hp[b]].tolist())) <= 1
-    (_, _), (_, _), (_, hp_late) = pasta_csmart.smart_masks(batch, 1.0, tok, torch.Generator().manual_seed(3))
-    assert hp_late.sum() > 2 * hp.sum()
+        # SMART's counts, exactly: k action steps (all there are, if fewer) and k' states, neither the first nor the last
+        k, k_obs = pasta_csmart.curriculum(progress, G)
+        for b in range(256):
+            steps_with_action = set(group[b][kinds[b] == common.KIND_ACTION].tolist())
+            assert len(set(group[b][hp[b]].tolist())) == min(int(k[b]), len(steps_with_action))  # every row with an action has a target
+            states = set(group[b][hm[b] & (kinds[b] == common.KIND_STATE)].tolist())
+            assert len(states) == min(int(k_obs[b]), max(0, int(G[b]) - 2)) and not states & {0, int(G[b]) - 1}
+    # the component that has to be masked is a random one, not the first: every component of s_t is masked equally often
+    (fm, _), (im, _), _ = pasta_csmart.smart_masks(batch, 0.0, tok, torch.Generator().manual_seed(4))
+    hopper = (batch["tokens"][:, 0] == tok.env_token("hopper")) & (length == 128)
+    freq = fm[hopper][:, 128 - 11:].float().mean(0)  # (11,): s_t^0 .. s_t^10
+    assert freq.max() - freq.min() < 0.15 and 0.45 < freq.mean() < 0.65
+    freq = im[hopper][:, 128 - 14: 128 - 11].float().mean(0)  # a_{t-1}^0 .. a_{t-1}^2
+    assert freq.max() - freq.min() < 0.15
+
+
+def test_csmart_every_term_serves_each_window_three_times():
+    batch, tok = mixed_windows(48)
+    model = common.Transformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32)).eval()
+    patterns = pasta_csmart.smart_masks(batch, 0.5, tok, torch.Generator().manual_seed(0))
+    every = pasta_csmart.objective(model, batch, 0.5, tok, pasta_csmart.Args(), torch.Generator().manual_seed(0))
+    assert [len(t[1]) for t in every] == [int(p.sum()) for _, p in patterns]  # all windows in all three terms
+    one = pasta_csmart.objective(model, batch, 0.5, tok, pasta_csmart.Args(every_term=False), torch.Generator().manual_seed(0))
+    term = torch.arange(48) % 3
+    assert [len(t[1]) for t in one] == [int(p[term == i].sum()) for i, (_, p) in enumerate(patterns)]
 
 
 # ----------------------------------------------------------------------------------------------- C-GPT
@@ -183,6 +233,42 @@ def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
     assert second["step"] == json.load(open(run_dir / "config.json"))["total_steps"] > first["step"]
     assert steps == sorted(steps) and steps[-1] == second["step"] and any(s > first["step"] for s in steps)
     assert not torch.equal(first["model"]["head.weight"], second["model"]["head.weight"])
+
+
+def test_an_empty_loss_term_is_skipped(synthetic_data, tmp_path):
+    # two windows, one term each: the hindsight-control term has no target in any batch (it was NaN)
+    proc = run_script("pasta_csmart.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--batch-size", "2",
+                      "--no-every-term", "--epochs", "0.02", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert all(np.isfinite(json.loads(line)["train/loss"]) for line in open(run_dir / "metrics.jsonl"))
+
+
+def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path):
+    """Ctrl-C a run, resume it: it ends with the weights of the same run left alone (its batches continue, not restart)."""
+    argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--eval-interval", "10", "--epochs", "60"]
+    whole = tmp_path / "whole"
+    whole.mkdir()
+    assert run_script("pasta_cbert.py", *argv, cwd=whole).returncode == 0
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "pasta_cbert.py"), *argv], cwd=cut, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130 and "interrupted at step" in out, err[-3000:]
+    (run_dir,) = (cut / "runs").iterdir()
+    stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"]
+    assert 0 < stopped < json.load(open(run_dir / "config.json"))["total_steps"]
+    assert run_script("pasta_cbert.py", *argv, "--resume", str(run_dir / "checkpoint.pt"), cwd=cut).returncode == 0
+    a = torch.load(next((whole / "runs").iterdir()) / "checkpoint.pt", weights_only=False)
+    b = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert a["step"] == b["step"]
+    for name in a["model"]:
+        torch.testing.assert_close(a["model"][name], b["model"][name], rtol=0, atol=0)
 
 
 def test_torchrun_two_processes(synthetic_data, tmp_path):

@@ -67,7 +67,7 @@ def test_visible_set(level, task, form, hidden, visible):
     domain = "hopper"
     spec = common.DOMAINS[domain]
     torch.manual_seed(0)
-    cfg = common.TransformerConfig(n_layer=2, n_head=2, n_embd=32)
+    cfg = common.TransformerConfig(n_layer=2, n_head=2, n_embd=32, modality_head_dim=64)  # wide heads: a random model's argmax varies more
     model = (common.ModalityTransformer(cfg, [domain]) if level == "modality" else common.Transformer(cfg)).eval()
     with torch.no_grad():  # large random weights, so that the argmax reacts to any input it sees
         for p in model.parameters():
