@@ -145,7 +145,7 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
         axes = jax.tree.map(lambda _: None, sys).tree_replace({"opt.gravity": 0}).replace(gravity=0)
         return sys.tree_replace({"opt.gravity": g}).replace(gravity=g), axes
 
-    env = DomainRandomizationVmapWrapper(EpisodeWrapper(base, episode_length, 1), with_gravity)
+    env = EpisodeWrapper(DomainRandomizationVmapWrapper(base, with_gravity), episode_length, 1)  # Brax's order: the time limit runs
     return jax.jit(env.reset), jax.jit(env.step)
 
 
@@ -236,10 +236,11 @@ if __name__ == "__main__":
         raise SystemExit(f"error: cannot read dataset {path}: {type(e).__name__}: {e}")
     if obs.shape[1:] != (spec.obs_dim,) or act.shape[1:] != (spec.act_dim,):
         raise SystemExit(f"error: {path} does not match {args.domain} ({spec.obs_dim} / {spec.act_dim})")
-    expert, random_return = meta["expert_return"], meta["random_return"]
-    if expert <= random_return:
-        print(f"warning: {path}: expert return {expert:.1f} is not above the random return {random_return:.1f}; "
-              "normalised scores of this dataset are not meaningful (collect with a larger budget)", file=sys.stderr)
+    expert, random_return, zero_return = meta["expert_return"], meta["random_return"], meta.get("zero_action_return")
+    best = max(r for r in (random_return, zero_return) if r is not None)
+    if expert < best + max(100.0, 0.5 * abs(best)):  # collect_sac.py's clearly_above
+        print(f"warning: {path}: the expert return {expert:.0f} is not clearly above the random ({random_return:.0f}) and zero-action "
+              f"({'unknown' if zero_return is None else f'{zero_return:.0f}'}) returns; normalised scores of this dataset say little", file=sys.stderr)
     tokens = torch.from_numpy(common.step_tokens(tokenizer, obs, act))
     episode_start = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
@@ -340,7 +341,7 @@ if __name__ == "__main__":
         print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
     out = {"args": asdict(args), "algorithm": "bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune,
            "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
-           "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return,
+           "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
            "scores": scores, "iqm": table, "command": " ".join(sys.argv)}
     with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)

@@ -7,7 +7,8 @@ mlp` trains an MLP on raw normalised observations and `--baseline scratch` the s
 random weights. One run evaluates the standard task, Sensor Failure (each of 11 observation coordinates
 zeroed) and Dynamics Change (gravity x0.1, x0.25, x4, x10), all in one batched Brax rollout per seed.
 
-The twin critics read the normalised raw observation and the action (see the README).
+The twin critics read the normalised raw observation and the action (`--critic-input representation`:
+T(s), detached, so that only the actor trains the transformer; see the README).
 
     python downstream_td3bc.py --checkpoint runs/<run_name>/checkpoint.pt --domain hopper
     python downstream_td3bc.py --baseline mlp --domain hopper
@@ -66,6 +67,8 @@ class Args:
     """TD3-BC's alpha: lambda = alpha / mean |Q| (paper: 2.5)"""
     critic_hidden: int = 256
     """hidden units of each of the critics' 2 layers"""
+    critic_input: str = "observation"
+    """what the critics read beside the action: observation (normalised raw) or representation (T(s), detached)"""
     head_hidden: int = 512
     """hidden units of the policy head (paper: 512, GELU)"""
     mlp_hidden: int = 256
@@ -101,6 +104,10 @@ def check_args(args: Args):
         raise SystemExit(f"error: unknown --baseline {args.baseline!r}; valid: none, mlp, scratch")
     if args.finetune not in ("probe", "last-layer", "full"):
         raise SystemExit(f"error: unknown --finetune {args.finetune!r}; valid: probe, last-layer, full")
+    if args.critic_input not in ("observation", "representation"):
+        raise SystemExit(f"error: unknown --critic-input {args.critic_input!r}; valid: observation, representation")
+    if args.critic_input == "representation" and args.baseline == "mlp":
+        raise SystemExit("error: --critic-input representation needs a transformer (not --baseline mlp)")
     if args.baseline != "mlp" and not args.checkpoint:
         raise SystemExit("error: --checkpoint is needed (or --baseline mlp)")
     if args.domain not in common.DOMAINS:
@@ -137,14 +144,14 @@ def evaluation_settings(args: Args):
 
 
 class TwinCritic(nn.Module):
-    """Two Q(s, a) MLPs on the normalised raw observation and the action."""
+    """Two Q(s, a) MLPs on the normalised state input (raw observation or T(s)) and the action."""
 
     def __init__(self, spec, hidden, obs_mean, obs_std):
         super().__init__()
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
-        self.qs = nn.ModuleList(nn.Sequential(nn.Linear(spec.step_len, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
-                                for _ in range(2))
+        self.qs = nn.ModuleList(nn.Sequential(nn.Linear(len(self.obs_mean) + spec.act_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                              nn.Linear(hidden, 1)) for _ in range(2))
 
     def forward(self, obs, action):
         x = torch.cat([(obs - self.obs_mean) / self.obs_std, action], -1)
@@ -179,7 +186,7 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
         axes = jax.tree.map(lambda _: None, sys).tree_replace({"opt.gravity": 0}).replace(gravity=0)
         return sys.tree_replace({"opt.gravity": g}).replace(gravity=g), axes
 
-    env = DomainRandomizationVmapWrapper(EpisodeWrapper(base, episode_length, 1), with_gravity)
+    env = EpisodeWrapper(DomainRandomizationVmapWrapper(base, with_gravity), episode_length, 1)  # Brax's order: the time limit runs
     return jax.jit(env.reset), jax.jit(env.step)
 
 
@@ -270,10 +277,11 @@ if __name__ == "__main__":
         raise SystemExit(f"error: cannot read dataset {path}: {type(e).__name__}: {e}")
     if obs.shape[1:] != (spec.obs_dim,) or act.shape[1:] != (spec.act_dim,):
         raise SystemExit(f"error: {path} does not match {args.domain} ({spec.obs_dim} / {spec.act_dim})")
-    expert, random_return = meta["expert_return"], meta["random_return"]
-    if expert <= random_return:
-        print(f"warning: {path}: expert return {expert:.1f} is not above the random return {random_return:.1f}; "
-              "normalised scores of this dataset are not meaningful (collect with a larger budget)", file=sys.stderr)
+    expert, random_return, zero_return = meta["expert_return"], meta["random_return"], meta.get("zero_action_return")
+    best = max(r for r in (random_return, zero_return) if r is not None)
+    if expert < best + max(100.0, 0.5 * abs(best)):  # collect_sac.py's clearly_above
+        print(f"warning: {path}: the expert return {expert:.0f} is not clearly above the random ({random_return:.0f}) and zero-action "
+              f"({'unknown' if zero_return is None else f'{zero_return:.0f}'}) returns; normalised scores of this dataset say little", file=sys.stderr)
     tokens = torch.from_numpy(common.step_tokens(tokenizer, obs, act))
     episode_start = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
@@ -298,13 +306,18 @@ if __name__ == "__main__":
     cache = args.baseline == "none" and args.finetune == "probe" and len(obs) < args.num_steps * args.batch_size
     features = None
 
-    # transitions with a known next state: all but the last step of time-limited episodes
+    # transitions whose next state is the next dataset step: all but the last step of time-limited episodes (its
+    # next state, the episode's final observation, is in no window); a terminal step's bootstrap is zeroed
     with np.load(path) as f:
-        rewards, terminals, timeouts, final_obs = f["rewards"], f["terminals"], f["timeouts"], f["final_observations"]
-    next_obs = np.concatenate([obs[1:], obs[-1:]])
-    last = np.flatnonzero(terminals | timeouts)
-    next_obs[last] = final_obs[: len(last)]
+        rewards, terminals, timeouts = f["rewards"], f["terminals"], f["timeouts"]
     transitions = torch.from_numpy(np.flatnonzero(~timeouts))
+
+    def critic_inputs(net, ends):  # the state the critics read at the dataset steps `ends`
+        if args.critic_input == "observation":
+            return torch.from_numpy(obs[ends.numpy()]).to(device)
+        x = inputs(ends)
+        with torch.no_grad():
+            return x["features"] if "features" in x else net.representation(x["window"]).float()
 
     run_name = f"{args.domain}__{args.exp_name}__{args.baseline if args.baseline != 'none' else ckpt['objective'] + '-' + args.finetune}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
@@ -342,7 +355,8 @@ if __name__ == "__main__":
             for p in trainable:
                 p.requires_grad_(True)
         # ---------------------------------------------------------------------- TD3-BC
-        critic = TwinCritic(spec, args.critic_hidden, obs_mean, obs_std).to(device)
+        D = encoder.cfg.n_embd if encoder is not None else 0
+        critic = TwinCritic(spec, args.critic_hidden, *((obs_mean, obs_std) if args.critic_input == "observation" else (np.zeros(D), np.ones(D)))).to(device)
         critic_target, policy_target = copy.deepcopy(critic), copy.deepcopy(policy)
         actor_opt = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=args.actor_lr)
         critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
@@ -350,12 +364,13 @@ if __name__ == "__main__":
         for step in pbar:
             ends = transitions[torch.randint(len(transitions), (args.batch_size,), generator=gen)]
             i = ends.numpy()
-            o, a = torch.from_numpy(obs[i]).to(device), torch.from_numpy(act[i]).to(device)
+            nexts = torch.clamp(ends + 1, max=len(obs) - 1)  # s' = step + 1
+            a = torch.from_numpy(act[i]).to(device)
             r, done = torch.from_numpy(rewards[i]).to(device), torch.from_numpy(terminals[i]).float().to(device)
-            o_next = torch.from_numpy(next_obs[i]).to(device)
+            o, o_next = critic_inputs(policy, ends), critic_inputs(policy_target, nexts)
             with torch.no_grad():
                 noise = (torch.randn_like(a) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-                a_next = (policy_target(**inputs(torch.clamp(ends + 1, max=len(obs) - 1))) + noise).clamp(-1.0, 1.0)  # s' = step + 1
+                a_next = (policy_target(**inputs(nexts)) + noise).clamp(-1.0, 1.0)
                 target_q = r + args.gamma * (1.0 - done) * critic_target(o_next, a_next).min(0).values
             critic_loss = ((critic(o, a) - target_q) ** 2).mean(1).sum()
             critic_opt.zero_grad(set_to_none=True)
@@ -403,9 +418,9 @@ if __name__ == "__main__":
     print(f"{'task':<18}{'IQM':>8}  95% CI            variants")
     for task, r in table.items():
         print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
-    out = {"args": asdict(args), "algorithm": "td3bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune,
+    out = {"args": asdict(args), "algorithm": "td3bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune, "critic_input": args.critic_input,
            "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
-           "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return,
+           "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
            "scores": scores, "iqm": table, "command": " ".join(sys.argv)}
     with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)

@@ -58,6 +58,19 @@ def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
     assert np.abs(obs[2] - obs[0]).max() > 1e-2
 
 
+def test_the_time_limit_runs_in_the_evaluation_env(hopper_env):
+    import jax
+    import jax.numpy as jnp
+
+    reset, step = hopper_env  # episode_length 30
+    state = reset(jax.random.split(jax.random.PRNGKey(0), 3))
+    for t in range(30):
+        assert float(state.info["truncation"].max()) == 0.0, t
+        state = step(state, jnp.zeros((3, 3)))
+    alive = np.asarray(state.info["steps"]) == 30  # envs that did not fall: ended by the time limit
+    assert alive.any() and (np.asarray(state.info["truncation"])[alive] == 1).all() and (np.asarray(state.done)[alive] == 1).all()
+
+
 class Recorder(nn.Module):
     """A policy that plays fixed pseudo-random actions and keeps every window it is shown."""
 
@@ -173,11 +186,12 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
         assert torch.allclose(policy(features=features[ends]), policy(window=windows(ends)), atol=1e-5)
 
 
-@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50"]])
+@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
 def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
     _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
     check_scores(out)
     assert out["algorithm"] == "td3bc"
+    assert out["critic_input"] == ("representation" if "representation" in argv else "observation")
 
 
 @pytest.mark.parametrize("argv, message", [
