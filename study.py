@@ -2,20 +2,25 @@
 
 Runs every step as its own script (a subprocess, so each one is the same command a person would type),
 skips the steps already complete, resumes an interrupted pre-training from its checkpoint, and prints
-where it stands. `--dry-run` lists the steps and their state without running anything.
+where it stands. `--dry-run` lists the steps, their state and what each needs, without running anything.
+`--launcher submitit` hands every step that is not done to submitit as its own job (SLURM on a
+cluster, submitit's local executor elsewhere), each submitted once the steps it needs are done, so
+independent steps run at the same time.
 
     python study.py --dry-run
-    python study.py                      # demo scale, on the shipped dataset
-    python study.py --scale paper --data-dir data/paper
+    python study.py                      # demo scale, on the shipped dataset, one step after another
+    python study.py --launcher submitit --slurm-partition gpu --scale paper --data-dir data/paper
 """
 
+import fcntl
 import glob
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import tyro
@@ -27,9 +32,21 @@ PRETRAIN = {"c-gpt": "pasta_cgpt.py", "c-bert": "pasta_cbert.py", "c-mtm": "past
 
 
 @dataclass
+class Resources:
+    gpus: int = 0
+    """GPUs per job (a pre-training with more than one runs under torchrun)"""
+    cpus: int = 4
+    """CPUs per job"""
+    mem_gb: int = 16
+    """memory per job, GB"""
+    hours: float = 4.0
+    """time limit per job, hours"""
+
+
+@dataclass
 class Args:
     scale: str = "demo"
-    """demo (CPU-sized budgets) or paper (the paper's budgets)"""
+    """demo (CPU-sized budgets), paper (the paper's budgets) or smoke (seconds per step: a test of the pipeline)"""
     domains: str = "hopper"
     """domains of the downstream tasks and single-domain pre-training (paper: all four)"""
     data_dir: str = "data/demo"
@@ -38,8 +55,36 @@ class Args:
     """where the scripts write their runs (each script writes runs/ in the working directory)"""
     report_dir: str = "report"
     """where the report goes"""
+    objectives: str = "all"
+    """pre-training objectives to include (comma-separated: c-gpt, c-bert, c-mtm, c-smart, mtm, smart), or all"""
+    tasks: str = "pretrain,zeroshot,bc,td3bc"
+    """parts of the study to include (the report always runs last)"""
     dry_run: bool = False
-    """list the steps and whether each is done, run nothing"""
+    """list the steps, whether each is done and what it needs, run nothing"""
+    launcher: str = "local"
+    """local (one step after another in this process) or submitit (one job per step, dependencies respected)"""
+
+    # submitit launcher
+    cluster: str = "auto"
+    """submitit's cluster: auto (SLURM where sbatch exists, else local processes), slurm or local"""
+    log_dir: str = "study_logs"
+    """submitit's job folders and logs, the step records (steps/) and the claims that stop two submissions running one step twice"""
+    max_jobs: int = 0
+    """jobs running at once; 0: no limit on SLURM, 2 with the local executor"""
+    poll_seconds: float = 5.0
+    """how often the launcher looks at its jobs"""
+    slurm_partition: str | None = None
+    """SLURM partition"""
+    slurm_extra: tuple[str, ...] = ()
+    """more sbatch parameters as KEY=VALUE (e.g. account=myproject qos=high constraint=a100)"""
+    pretrain: Resources = field(default_factory=lambda: Resources(gpus=1, cpus=10, mem_gb=64, hours=24.0))
+    """resources of a pre-training job"""
+    zeroshot: Resources = field(default_factory=lambda: Resources(gpus=1, cpus=4, mem_gb=32, hours=2.0))
+    """resources of a zero-shot job"""
+    downstream: Resources = field(default_factory=lambda: Resources(gpus=1, cpus=8, mem_gb=32, hours=12.0))
+    """resources of a BC or TD3-BC job"""
+    report: Resources = field(default_factory=lambda: Resources(gpus=0, cpus=2, mem_gb=8, hours=1.0))
+    """resources of the report job"""
 
 
 BUDGETS = {
@@ -47,8 +92,19 @@ BUDGETS = {
              "zeroshot": ["--num-samples", "64"]},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
               "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"]},
+    "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
+                           "--wandb-mode", "disabled"],
+              "downstream": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
+                             "--wandb-mode", "disabled"],
+              "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"]},
 }
 PAPER_STEPS = {"downstream_bc.py": ["--num-steps", "80000"], "downstream_td3bc.py": ["--num-steps", "140000"]}
+
+
+def script(name: str) -> str:
+    """A script of this repository as a command names it: relative when run from the repository, else absolute."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), name)
+    return os.path.relpath(path) if not os.path.relpath(path).startswith("..") else path
 
 
 def matched_epochs(data_dir: str, domain: str, epochs: float) -> float:
@@ -75,58 +131,238 @@ def pretrain_state(run_dir):
 
 
 def plan(args: Args):
-    """Every step as (name, command, state); commands that need a checkpoint name it by its run folder."""
+    """Every step as (name, command, state, needs): commands that need a checkpoint name it by its run folder,
+    `needs` lists the names of the steps that must be done first."""
     b = BUDGETS[args.scale]
     domains = [d for d in args.domains.split(",") if d]
+    objectives = list(PRETRAIN) if args.objectives == "all" else [o for o in args.objectives.split(",") if o]
+    tasks = set(args.tasks.split(","))
     steps, checkpoints = [], {}
-    pretrains = [(obj, "all", f"study-{obj}-multi") for obj in PRETRAIN] + [("c-bert", d, f"study-c-bert-{d}") for d in domains]
+    pretrains = [(obj, "all", f"study-{obj}-multi") for obj in objectives] + [("c-bert", d, f"study-c-bert-{d}") for d in domains
+                                                                               if "c-bert" in objectives]
     for obj, dom, exp in pretrains:
         run = find_run(args.runs_dir, exp)
         state = pretrain_state(run)
-        cmd = [sys.executable, PRETRAIN[obj], "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, *b["pretrain"]]
+        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, *b["pretrain"]]
         if dom != "all" and os.path.exists(os.path.join(args.data_dir, f"{dom}.npz")):
             cmd[cmd.index("--epochs") + 1] = str(matched_epochs(args.data_dir, dom, float(cmd[cmd.index("--epochs") + 1])))
         if state == "partial":
             cmd += ["--resume", os.path.join(run, "checkpoint.pt")]
-        steps.append((f"pretrain {obj} on {dom}", cmd, state))
-        checkpoints[(obj, dom)] = os.path.join(run, "checkpoint.pt") if run else f"<{exp} checkpoint>"
+        if "pretrain" in tasks or state == "done":
+            steps.append((f"pretrain {obj} on {dom}", cmd, state, []))
+            checkpoints[(obj, dom)] = os.path.join(run, "checkpoint.pt") if run else f"<{exp} checkpoint>"
     for (obj, dom), ckpt in checkpoints.items():
         exp = f"study-zeroshot-{obj}-{dom}"
-        steps.append((f"zero-shot {obj} ({dom})", [sys.executable, "zeroshot_eval.py", "--checkpoint", ckpt, "--exp-name", exp, *b["zeroshot"]],
-                      "done" if find_run(args.runs_dir, exp) and os.path.exists(os.path.join(find_run(args.runs_dir, exp), "zeroshot.json")) else "todo"))
+        if "zeroshot" in tasks:
+            steps.append((f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, *b["zeroshot"]],
+                          "done" if find_run(args.runs_dir, exp) and os.path.exists(os.path.join(find_run(args.runs_dir, exp), "zeroshot.json")) else "todo",
+                          [f"pretrain {obj} on {dom}"]))
     for d in domains:
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
         jobs += [("downstream_bc.py", "c-bert", d, "full", "none"), ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
                  ("downstream_bc.py", None, None, "full", "mlp")]  # Table 2, Figure 3b
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
-        for script, obj, dom, ft, baseline in jobs:
-            exp = f"study-{script[len('downstream_'):-3]}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
-            cmd = [sys.executable, script, "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft, "--baseline", baseline,
-                   *b["downstream"], *(PAPER_STEPS[script] if args.scale == "paper" else [])]
+        for name, obj, dom, ft, baseline in jobs:
+            if name[len("downstream_"):-3] not in tasks or (baseline != "mlp" and (obj, dom) not in checkpoints):
+                continue
+            exp = f"study-{name[len('downstream_'):-3]}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
+            cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft, "--baseline", baseline,
+                   *b["downstream"], *(PAPER_STEPS[name] if args.scale == "paper" else [])]
             if baseline != "mlp":
                 cmd += ["--checkpoint", checkpoints[(obj, dom)]]
             run = find_run(args.runs_dir, exp)
-            steps.append((f"{script[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", cmd,
-                          "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo"))
-    steps.append(("report", [sys.executable, "report.py", "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always"))
+            steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", cmd,
+                          "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo",
+                          [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
+    steps.append(("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
+                  [name for name, _, _, _ in steps]))
     return steps
 
 
+def slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_")
+
+
+def stage_of(name: str) -> str:
+    return "pretrain" if name.startswith("pretrain") else "zeroshot" if name.startswith("zero-shot") else "report" if name == "report" else "downstream"
+
+
+class StepJob:
+    """One study step as a submitit job: plans again where it runs (the checkpoints it needs exist by then),
+    prints and runs the step's command line, and records when it started and ended. On preemption or the
+    time limit it stops the command with Ctrl-C (a pre-training saves its checkpoint) and asks to be
+    requeued; the requeued job resumes (submitit's checkpointing protocol)."""
+
+    def __init__(self, args: Args, name: str, cwd: str, gpus=None):
+        self.args, self.name, self.cwd, self.gpus, self._proc = args, name, cwd, gpus, None  # gpus: the local executor's share
+
+    def __getstate__(self):  # the running process does not travel with a requeued job
+        return {k: v for k, v in self.__dict__.items() if k != "_proc"} | {"_proc": None}
+
+    def __call__(self):
+        os.chdir(self.cwd)
+        steps = {n: (cmd, state) for n, cmd, state, _ in plan(self.args)}
+        cmd, state = steps[self.name]
+        gpus = getattr(self.args, stage_of(self.name)).gpus if self.gpus is None else len(self.gpus)
+        if stage_of(self.name) == "pretrain" and gpus > 1:
+            cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={gpus}", *cmd[1:]]
+        import submitit
+
+        record = {"name": self.name, "command": " ".join(cmd[1:]), "start": time.time(), "job_id": submitit.JobEnvironment().job_id}
+        print(f"[{self.name}]\n$ {record['command']}", flush=True)
+        env = os.environ if self.gpus is None else dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, self.gpus)))
+        self._proc = subprocess.Popen(cmd, env=env)
+        record.update(returncode=self._proc.wait(), end=time.time())
+        os.makedirs(os.path.join(self.args.log_dir, "steps"), exist_ok=True)
+        with open(os.path.join(self.args.log_dir, "steps", slug(self.name) + ".json"), "w") as f:
+            json.dump(record, f)
+        if record["returncode"] != 0:
+            raise RuntimeError(f"step {self.name!r} failed with exit code {record['returncode']}: {record['command']}")
+        return record
+
+    def checkpoint(self):
+        import submitit
+
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGINT)  # a pre-training writes its checkpoint on Ctrl-C
+            try:
+                self._proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+        return submitit.helpers.DelayedSubmission(StepJob(self.args, self.name, self.cwd, self.gpus))
+
+
+def job_alive(executor, job_id: str) -> bool:
+    """Is a job that an earlier submission claimed still queued or running?"""
+    if executor.cluster == "slurm":
+        import submitit
+
+        return submitit.SlurmJob(folder=executor.folder, job_id=job_id).state in ("PENDING", "RUNNING", "REQUEUED", "CONFIGURING", "COMPLETING",
+                                                                                  "SUSPENDED", "RESIZING", "UNKNOWN")
+    try:
+        os.kill(int(job_id), 0)  # local jobs: the controller process
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def local_gpus() -> list:
+    """This machine's GPUs, for the local executor (CUDA_VISIBLE_DEVICES is not read: jobs get indices)."""
+    try:
+        return list(range(subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True).stdout.count("GPU ")))
+    except OSError:
+        return []
+
+
+def launch_submitit(args: Args):
+    """Submit each step that is not done once the steps it needs are done, at most `max_jobs` at a time; report
+    failures with their log and command, never start a failed step's dependents, and let the rest go on."""
+    import submitit
+
+    os.makedirs(os.path.join(args.log_dir, "claims"), exist_ok=True)
+    here = os.path.dirname(os.path.abspath(__file__))  # the jobs unpickle study.StepJob: they must find this module
+    os.environ["PYTHONPATH"] = os.pathsep.join([here] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+    executor = submitit.AutoExecutor(folder=os.path.join(args.log_dir, "%j"), cluster=None if args.cluster == "auto" else args.cluster)
+    extra = dict(kv.split("=", 1) for kv in args.slurm_extra)
+    gpus = local_gpus() if executor.cluster != "slurm" else []  # local jobs get GPUs of their own, never one another's
+    limit = args.max_jobs or (2 if executor.cluster != "slurm" and not gpus else 0)
+    busy = {}  # local job -> its GPUs
+    names = [n for n, _, _, _ in plan(args)]
+    running, failed, skipped, elsewhere, submitted = {}, {}, set(), {}, 0
+    print(f"submitit ({executor.cluster}): {len(names)} steps, at most {limit or 'any number of'} jobs at a time; logs in {args.log_dir}/")
+    while True:
+        steps = {n: (cmd, state, needs) for n, cmd, state, needs in plan(args)}
+        for name, job in list(running.items()):
+            if job.done():
+                del running[name]
+                busy.pop(name, None)
+                try:
+                    job.result()
+                    print(f"done    {name}  (job {job.job_id})", flush=True)
+                except Exception as e:  # noqa: BLE001 - submitit raises the job's error, whatever it was
+                    failed[name] = job
+                    print(f"FAILED  {name}  (job {job.job_id})\n        log: {job.paths.stdout} and {job.paths.stderr}\n"
+                          f"        command: {' '.join(steps[name][0][1:])}\n        {str(e).strip().splitlines()[-1] if str(e).strip() else ''}", flush=True)
+        outputs = [p for pattern in ("*/zeroshot.json", "*/scores.json", "*/metrics.jsonl") for p in glob.glob(os.path.join(args.runs_dir, pattern))]
+        report = os.path.join(args.report_dir, "tables.md")
+        fresh_report = os.path.exists(report) and all(os.path.getmtime(report) >= os.path.getmtime(p) for p in outputs)
+        elsewhere = {n: j for n, j in elsewhere.items() if job_alive(executor, j)}  # claimed by another submission, still running
+        done = {n for n, (_, state, _) in steps.items() if (state == "done" or (n == "report" and fresh_report)) and n not in running and n not in elsewhere}
+        waiting = False
+        with open(os.path.join(args.log_dir, "claims", ".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one submission at a time decides what to claim
+            for name in names:
+                cmd, state, needs = steps[name]
+                if name in done or name in running or name in failed or name in skipped or name in elsewhere:
+                    waiting |= name in elsewhere
+                    continue
+                if any(d in failed or d in skipped for d in needs):
+                    skipped.add(name)
+                    print(f"skipped {name}: it needs {', '.join(d for d in needs if d in failed or d in skipped)}", flush=True)
+                    continue
+                waiting = True
+                if not all(d in done for d in needs) or (limit and len(running) >= limit):
+                    continue
+                claim = os.path.join(args.log_dir, "claims", slug(name) + ".json")
+                if os.path.exists(claim) and job_alive(executor, json.load(open(claim))["job_id"]):
+                    elsewhere[name] = json.load(open(claim))["job_id"]
+                    print(f"running elsewhere {name} (job {elsewhere[name]}): waiting for it", flush=True)
+                    continue
+                res = getattr(args, stage_of(name))
+                gpu_args = {"gpus_per_node": res.gpus}
+                if executor.cluster != "slurm":
+                    free = [g for g in gpus if all(g not in used for used in busy.values())]
+                    if gpus and res.gpus and len(free) < min(res.gpus, len(gpus)):
+                        continue  # waits for GPUs
+                    busy[name] = free[: min(res.gpus, len(gpus))]
+                    gpu_args = {"gpus_per_node": 0}  # the job hands its GPUs to the step itself (CUDA_VISIBLE_DEVICES)
+                executor.update_parameters(name=f"pasta-{slug(name)}"[:64], timeout_min=int(res.hours * 60), cpus_per_task=res.cpus, mem_gb=res.mem_gb,
+                                           slurm_partition=args.slurm_partition, slurm_additional_parameters=extra, **gpu_args)
+                job = executor.submit(StepJob(args, name, os.getcwd(), busy.get(name)))
+                with open(claim, "w") as f:
+                    json.dump({"job_id": job.job_id, "cluster": executor.cluster, "submitted": time.time()}, f)
+                running[name] = job
+                submitted += 1
+                print(f"submit  {name}  (job {job.job_id})", flush=True)
+        if not running and not waiting:
+            break
+        time.sleep(args.poll_seconds)
+    left = [n for n in names if n not in done]
+    print(f"submitted {submitted} jobs; {len(failed)} failed, {len(skipped)} not started because a step they need failed"
+          + (f"; not done: {', '.join(left)}" if left else "; every step is done"))
+    return 1 if failed else 0
+
+
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    import study  # submitit pickles study.StepJob by reference to this module, not to the __main__ copy of it
+
+    args = tyro.cli(study.Args)
     if args.scale not in BUDGETS:
-        raise SystemExit(f"error: unknown --scale {args.scale!r}; valid: demo, paper")
+        raise SystemExit(f"error: unknown --scale {args.scale!r}; valid: {', '.join(BUDGETS)}")
+    if args.launcher not in ("local", "submitit"):
+        raise SystemExit(f"error: unknown --launcher {args.launcher!r}; valid: local, submitit")
+    if args.cluster not in ("auto", "slurm", "local"):
+        raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
+    if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
+        raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
+    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc")]:
+        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc")
+    if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
+        raise SystemExit(f"error: --slurm-extra takes KEY=VALUE, got {bad[0]!r}")
     steps = plan(args)
-    done = sum(s == "done" for _, _, s in steps)
+    done = sum(s == "done" for _, _, s, _ in steps)
     print(f"{len(steps)} steps, {done} done already")
-    for i, (name, cmd, state) in enumerate(steps, 1):
-        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}" + (f"\n          {' '.join(cmd[1:])}" if args.dry_run and state != "done" else ""))
+    for i, (name, cmd, state, needs) in enumerate(steps, 1):
+        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}" + (f"\n          {' '.join(cmd[1:])}" if args.dry_run and state != "done" else "")
+              + (f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}" if args.dry_run and needs and state != "done" else ""))
     if args.dry_run:
         sys.exit(0)
+    if args.launcher == "submitit":
+        sys.exit(study.launch_submitit(args))
     t0 = time.time()
     for i in range(len(steps)):
-        name, cmd, state = plan(args)[i]  # re-planned: checkpoint paths exist once their pre-training ran
+        name, cmd, state, _ = plan(args)[i]  # re-planned: checkpoint paths exist once their pre-training ran
         if state == "done":
             continue
         print(f"\n[{i + 1}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)

@@ -1,6 +1,9 @@
-"""study.py: the dry run lists every step, marks what is complete, and resumes a partial pre-training."""
+"""study.py: the dry run lists every step, marks what is complete, and resumes a partial pre-training; the
+submitit launcher (its local executor) runs steps side by side in dependency order and skips a failed step's dependents."""
 
+import glob
 import json
+import os
 
 import study
 from conftest import run_script
@@ -19,16 +22,16 @@ def test_dry_run_lists_and_skips(tmp_path):
     runs = tmp_path / "runs"
     args = study.Args(runs_dir=str(runs), domains="hopper")
     steps = study.plan(args)
-    names = [n for n, _, _ in steps]
+    names = [n for n, _, _, _ in steps]
     # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 14 downstream runs, the report
     assert len(steps) == 7 + 7 + 14 + 1 and names[-1] == "report"
-    assert all(s == "todo" for _, _, s in steps[:-1])
+    assert all(s == "todo" for _, _, s, _ in steps[:-1])
     done = fake_pretrain(runs, "study-c-bert-multi", 10, 10)
     partial = fake_pretrain(runs, "study-c-gpt-multi", 4, 10)
     bc = runs / "hopper__study-bc-c-bert-all-full__c-bert-full__1__124"
     bc.mkdir()
     (bc / "scores.json").write_text("{}")
-    steps = {n: (c, s) for n, c, s in study.plan(args)}
+    steps = {n: (c, s) for n, c, s, _ in study.plan(args)}
     assert steps["pretrain c-bert on all"][1] == "done"
     cmd, state = steps["pretrain c-gpt on all"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(partial / "checkpoint.pt")]
@@ -51,6 +54,59 @@ def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, t
             tokens[d] = f["observations"].size + f["actions"].size  # one token per component
     expected = 2.0 * sum(tokens.values()) / tokens["hopper"]
     assert abs(study.matched_epochs(str(synthetic_data), "hopper", 2.0) - expected) < 0.01
-    steps = {n: c for n, c, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper"))}
+    steps = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper"))}
     single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
     assert multi[multi.index("--epochs") + 1] == "2" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 2.0)
+
+
+def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
+    steps = {n: needs for n, _, _, needs in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper"))}
+    assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
+    assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
+    assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report"}
+    some = {n for n, _, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))}
+    assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
+
+
+SMOKE = ["--scale", "smoke", "--objectives", "c-gpt,mtm", "--tasks", "pretrain,zeroshot", "--domains", "hopper", "--poll-seconds", "0.5"]
+
+
+def outputs(root):
+    """The kinds of files a study wrote: run files by step kind, and the report."""
+    kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "runs" / "*" / "*"))
+             if os.path.basename(p) in ("checkpoint.pt", "config.json", "metrics.jsonl", "zeroshot.json")}
+    return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report" / "*"))}
+
+
+def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tmp_path):
+    data = ["--data-dir", str(synthetic_data)]
+    (tmp_path / "submitit").mkdir()
+    proc = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
+    assert proc.returncode == 0 and "submitted 5 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
+    records = {r["name"]: r for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))}
+    needs = {n: d for n, _, _, d in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "runs"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
+    assert set(records) == set(needs) and all(r["returncode"] == 0 for r in records.values())
+    for name, r in records.items():  # nothing started before the steps it needs had ended
+        assert all(records[d]["end"] <= r["start"] for d in needs[name]), name
+    a, b = records["pretrain c-gpt on all"], records["pretrain mtm on all"]
+    assert a["start"] < b["end"] and b["start"] < a["end"]  # the two pre-trainings ran at the same time
+    # the same kinds of outputs as the local launcher, one step after another
+    (tmp_path / "local").mkdir()
+    local = run_script("study.py", *SMOKE, *data, cwd=tmp_path / "local")
+    assert local.returncode == 0, local.stderr[-3000:]
+    assert outputs(tmp_path / "submitit") == outputs(tmp_path / "local") and ("report", "tables.md") in outputs(tmp_path / "local")
+    # a second submission finds everything done and submits nothing
+    again = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
+    assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[-2000:]
+
+
+def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data, tmp_path):
+    fake_pretrain(tmp_path / "runs", "study-c-gpt-multi", 4, 10)  # a partial pre-training whose checkpoint cannot be read
+    proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), "--launcher", "submitit", cwd=tmp_path)
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "FAILED  pretrain c-gpt on all" in out and "study_logs/" in out and "command: " in out and "--resume" in out
+    assert "skipped zero-shot c-gpt (all): it needs pretrain c-gpt on all" in out and "skipped report" in out
+    ran = {json.load(open(p))["name"] for p in glob.glob(str(tmp_path / "study_logs" / "steps" / "*.json"))}
+    assert ran == {"pretrain c-gpt on all", "pretrain mtm on all", "zero-shot mtm (all)"}  # the rest went on
+    assert "1 failed, 2 not started" in out
