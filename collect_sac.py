@@ -39,7 +39,9 @@ class Args:
     episode_length: int = 1000
     """time limit of an episode (paper: 1000)"""
     keep_fraction: float = 0.2
-    """share of each agent's transitions kept, its latest complete episodes (paper: 0.2)"""
+    """share of each agent's transitions kept, its latest complete episodes (paper: 0.2; the shipped demo data: 0.04, to fit the repository)"""
+    expert_span: float = 0.2
+    """share of training, from the end, whose deterministic evaluations average into the expert return (paper: the kept data's span, 0.2)"""
 
     # SAC, paper's appendix table
     learning_rate: float = 3e-4
@@ -86,7 +88,7 @@ AUTO_BACKENDS = {"halfcheetah": "positional", "hopper": "mjx", "walker2d": "mjx"
 """--backend auto: MuJoCo's own physics (mjx) where positional makes standing still a local optimum SAC does not leave (README)"""
 # settings a checkpoint must share with the command that resumes it
 RESUME_KEYS = ("seed", "num_agents", "num_envs", "episode_length", "learning_rate", "gamma", "tau", "batch_size", "hidden_size",
-               "buffer_size", "updates_per_step", "learning_starts", "chunk_steps", "eval_interval", "num_eval_envs", "keep_fraction")
+               "buffer_size", "updates_per_step", "learning_starts", "chunk_steps", "eval_interval", "num_eval_envs")
 
 
 def clearly_above(expert: float, references) -> bool:
@@ -104,8 +106,9 @@ def check_args(args: Args) -> list:
                  "eval_interval", "checkpoint_every"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if not 0 < args.keep_fraction <= 1:
-        raise SystemExit(f"error: --keep-fraction must be in (0, 1], got {args.keep_fraction}")
+    for name in ("keep_fraction", "expert_span"):
+        if not 0 < getattr(args, name) <= 1:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be in (0, 1], got {getattr(args, name)}")
     if args.updates_per_step * args.num_envs < 0.5:
         raise SystemExit(f"error: --updates-per-step x --num-envs must be at least one update per iteration, got {args.updates_per_step}")
     if args.backend not in ("auto", "positional", "spring", "generalized", "mjx"):
@@ -378,9 +381,9 @@ if __name__ == "__main__":
                 os.replace(ckpt_path + ".tmp", ckpt_path)
         train_time = time_before + time.time() - t_start
 
-        # the expert: mean deterministic return of the evaluations made while the kept data was collected
+        # the expert: mean deterministic return of the evaluations of the last expert_span of training
         steps_per_agent = iterations * E
-        kept_span = [c for c in curve if c[0] >= (1 - args.keep_fraction) * steps_per_agent] or curve[-1:]
+        kept_span = [c for c in curve if c[0] >= (1 - args.expert_span) * steps_per_agent] or curve[-1:]
         expert_per_agent = np.mean([c[1][:A] for c in kept_span], 0)
         zero_return, random_ret = float(np.mean([c[1][A] for c in curve])), float(np.mean([c[1][A + 1] for c in curve]))
 
@@ -416,7 +419,7 @@ if __name__ == "__main__":
             "domain": domain, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names),
             "brax_version": brax.__version__, "jax_version": jax.__version__, "backend": backend,
             "sac": {k: getattr(args, k) for k in ("learning_rate", "gamma", "tau", "batch_size", "hidden_size", "buffer_size", "updates_per_step", "learning_starts", "num_envs")},
-            "seeds": [args.seed + i for i in range(A)], "steps_per_agent": steps_per_agent, "keep_fraction": args.keep_fraction,
+            "seeds": [args.seed + i for i in range(A)], "steps_per_agent": steps_per_agent, "keep_fraction": args.keep_fraction, "expert_span": args.expert_span,
             "episode_length": args.episode_length, "wall_time_s": round(time_before + time.time() - t_start, 1),
             "train_time_s": round(train_time, 1),
             "command": " ".join(["python"] + sys.argv), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),

@@ -20,7 +20,9 @@ import jax.numpy as jnp
 p = argparse.ArgumentParser()
 p.add_argument("--domain", default="hopper")
 p.add_argument("--num-agents", type=int, default=2)
-p.add_argument("--num-envs", type=int, default=16)
+p.add_argument("--num-envs", type=int, default=64)
+p.add_argument("--updates-per-step", type=float, default=0.25)
+p.add_argument("--backend", default="auto")
 p.add_argument("--chunk-steps", type=int, default=50)
 p.add_argument("--repeats", type=int, default=3)
 cli = p.parse_args()
@@ -31,12 +33,20 @@ out = tempfile.mkdtemp()
 steps = 2 * cli.chunk_steps * cli.num_envs
 sys.argv = ["collect_sac.py", "--domains", cli.domain, "--num-agents", str(cli.num_agents), "--num-envs", str(cli.num_envs),
             "--total-timesteps", str(steps), "--learning-starts", "0", "--chunk-steps", str(cli.chunk_steps), "--num-eval-envs", "2",
-            "--episode-length", "1000", "--output-dir", out, "--wandb-mode", "disabled"]
+            "--episode-length", "1000", "--output-dir", out, "--wandb-mode", "disabled", "--updates-per-step", str(cli.updates_per_step),
+            "--backend", cli.backend, "--buffer-size", str(steps), "--eval-interval", str(10 * steps)]
 os.chdir(out)
 g = runpy.run_path(os.path.join(root, "collect_sac.py"), run_name="__main__")
 A, E, L, U, n = g["A"], g["E"], g["L"], g["updates"], cli.chunk_steps
 learner, buffer, env_state, key = g["learner"], g["buffer"], g["env_state"], g["key"]
-ep_return, it0 = g["ep_return"], g["iterations"]
+ep_return, ep_length, it0 = g["ep_return"], g["ep_length"], g["iterations"]
+held = {"buffer": buffer}  # train_chunk donates its buffer: each call gets the one the last call returned
+
+
+def loop_call():
+    out = g["train_chunk"](learner, held["buffer"], env_state, ep_return, ep_length, key, it0)
+    held["buffer"] = out[1]
+    return out
 
 
 def timed(fn, *a):
@@ -49,8 +59,9 @@ def timed(fn, *a):
     return best
 
 
-loop = timed(lambda: g["train_chunk"](learner, buffer, env_state, ep_return, key, it0))
+loop = timed(loop_call)
 filled = g["cap"]
+buffer = held["buffer"]
 
 
 @jax.jit
@@ -69,7 +80,7 @@ def bare_env(state, key):
 
 upd = timed(bare_updates, learner, key)
 envt = timed(bare_env, env_state, key)
-print(f"device: {jax.devices()[0].device_kind}, backend {g['args'].backend}, {cli.domain}, {A} agents x {E} envs, {U} updates per iteration, batch {g['args'].batch_size}")
+print(f"device: {jax.devices()[0].device_kind}, backend {g['backend']}, {cli.domain}, {A} agents x {E} envs, {U} updates per iteration, batch {g['args'].batch_size}")
 print(f"bare SAC updates/s (all agents): {n * U * A / upd:.0f}")
 print(f"bare env steps/s (all agents):   {n * A * E / envt:.0f}")
 print(f"loop: {n * U * A / loop:.0f} updates/s and {n * A * E / loop:.0f} env steps/s, interleaved")
