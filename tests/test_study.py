@@ -110,3 +110,20 @@ def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data
     ran = {json.load(open(p))["name"] for p in glob.glob(str(tmp_path / "study_logs" / "steps" / "*.json"))}
     assert ran == {"pretrain c-gpt on all", "pretrain mtm on all", "zero-shot mtm (all)"}  # the rest went on
     assert "1 failed, 2 not started" in out
+
+
+def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(tmp_path):
+    import pickle
+    import subprocess
+    import sys
+    import time
+
+    job = study.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path))
+    script = "import time\ntry:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n"
+    job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path)
+    time.sleep(1.0)  # the child is in its sleep
+    resubmission = job.checkpoint()
+    assert job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"  # it saved, as a pre-training does on Ctrl-C
+    again = resubmission.function
+    assert isinstance(again, study.StepJob) and again.name == job.name and again._proc is None
+    assert pickle.loads(pickle.dumps(job)).name == job.name  # the running process does not travel with the job
