@@ -71,7 +71,7 @@ class Args:
     checkpoint_every: int = 5
     """chunks between checkpoints (`<output-dir>/checkpoints/<domain>.npz`: learners, optimisers, replay buffer, env states, RNG, curves)"""
     resume: bool = True
-    """continue from a domain's checkpoint when one exists (written with the same settings; --total-timesteps may grow)"""
+    """continue from a domain's checkpoint when one exists (same settings; it is kept once the dataset is written, so a larger --total-timesteps trains on); --no-resume starts afresh"""
     output_dir: str = "data/sac"
     """where the datasets go (the shipped demo dataset lives in data/demo and is never the default)"""
     overwrite: bool = False
@@ -437,7 +437,6 @@ if __name__ == "__main__":
         with open(tmp, "wb") as f:  # write then rename: an interrupted run leaves no half-written dataset
             np.savez_compressed(f, metadata=np.array(json.dumps(metadata)), **data)
         os.replace(tmp, path)
-        os.remove(ckpt_path)  # the collection is finished; a new run of this command starts afresh
         summary[domain] = {k: metadata[k] for k in ("num_transitions", "num_episodes", "dataset_mean_return", "expert_return", "zero_action_return",
                                                     "random_return", "wall_time_s")}
         wandb.summary.update({f"{domain}/{k}": v for k, v in summary[domain].items()})

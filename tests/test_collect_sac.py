@@ -96,7 +96,8 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     np.testing.assert_allclose(meta["expert_return"], np.mean(meta["learning_curve"][-1][1][:2]), rtol=1e-6)
     np.testing.assert_allclose(meta["zero_action_return"], np.mean([c[1][2] for c in meta["learning_curve"]]), rtol=1e-6)
     np.testing.assert_allclose(meta["dataset_mean_return"], np.average(d["episode_returns"], weights=d["episode_lengths"]), rtol=1e-5)
-    assert not (out / "checkpoints" / "hopper.npz").exists()  # a finished collection leaves no checkpoint
+    with np.load(out / "checkpoints" / "hopper.npz") as f:  # kept, at the last step: a larger --total-timesteps would train on
+        assert json.loads(str(f["info"]))["it"] * 8 == 1600
 
 
 def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path):
@@ -126,7 +127,6 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     for k in a.files:
         if k != "metadata":
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    assert not ckpt.exists()
 
 
 def test_existing_output_is_refused(tiny_dataset):
