@@ -10,5 +10,5 @@ log=${OUT:-/tmp}/bench_gpu.txt
   python -c "import torch, jax; print('torch', torch.__version__, 'cuda', torch.version.cuda, '| jax', jax.__version__, jax.devices())"
   python benchmarks/bench_pretrain.py --batch-size 4096 --n-layer 10 --n-embd 256 --steps 20
   python benchmarks/bench_pretrain.py --batch-size 4096 --n-layer 10 --n-embd 256 --steps 20 --compile --scripts pasta_cbert,pasta_cgpt
-  python benchmarks/bench_collect.py --domain hopper --num-agents 10 --num-envs 64 --repeats 3
+  python benchmarks/bench_collect.py --domain hopper --num-agents 10 --num-envs 64 --updates-per-step 1 --repeats 3
 } 2>&1 | tee "$log"
