@@ -2,7 +2,7 @@
 
 The whole loop is JAX: Brax step, replay insert and gradient updates run in one `jax.lax.scan`, and the
 agents (seeds) of a domain train side by side under `jax.vmap`. One dataset per domain is written to
-`<output-dir>/<domain>.npz` (layout in the README, "Dataset format"), with its metadata inside.
+`<output-dir>/<domain>.npz` (layout in docs/datasets.md, "Dataset format"), with its metadata inside.
 
     python collect_sac.py --domains hopper --output-dir data/sac
 """
@@ -57,7 +57,7 @@ class Args:
     buffer_size: int = 1_000_000
     """replay buffer size per agent (must hold at least keep_fraction of total_timesteps)"""
     updates_per_step: float = 0.25
-    """gradient steps per environment step of an agent (paper: 1; 0.25 with 64 envs learns about as much per CPU-second and collects 4x the data, README)"""
+    """gradient steps per environment step of an agent (paper: 1; 0.25 with 64 envs learns about as much per CPU-second and collects 4x the data, benchmarks/RESULTS.md)"""
     learning_starts: int = 5_000
     """environment steps per agent with uniform random actions before learning starts"""
 
@@ -85,7 +85,7 @@ class Args:
 
 
 AUTO_BACKENDS = {"halfcheetah": "positional", "hopper": "mjx", "walker2d": "mjx", "ant": "positional"}
-"""--backend auto: MuJoCo's own physics (mjx) where positional makes standing still a local optimum SAC does not leave (README)"""
+"""--backend auto: MuJoCo's own physics (mjx) where positional makes standing still a local optimum SAC does not leave (docs/datasets.md)"""
 # settings a checkpoint must share with the command that resumes it
 RESUME_KEYS = ("seed", "num_agents", "num_envs", "episode_length", "learning_rate", "gamma", "tau", "batch_size", "hidden_size",
                "buffer_size", "updates_per_step", "learning_starts", "chunk_steps", "eval_interval", "num_eval_envs")

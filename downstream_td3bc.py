@@ -8,7 +8,7 @@ random weights. One run evaluates the standard task, Sensor Failure (each of 11 
 zeroed) and Dynamics Change (gravity x0.1, x0.25, x4, x10), all in one batched Brax rollout per seed.
 
 The twin critics read the normalised raw observation and the action (`--critic-input representation`:
-T(s), detached, so that only the actor trains the transformer; see the README).
+T(s), detached, so that only the actor trains the transformer; docs/implementation-notes.md).
 
     python downstream_td3bc.py --checkpoint runs/<run_name>/checkpoint.pt --domain hopper
     python downstream_td3bc.py --baseline mlp --domain hopper

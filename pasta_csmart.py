@@ -7,7 +7,7 @@ control (components of exactly k actions and k' states, SMART's curriculum growi
 SMART, every window serves all three terms (three forward passes a step); `--no-every-term` lets each
 window serve one of them, a third of the compute. Forward and inverse dynamics are predicted at the
 window's last transition only (SMART predicts them at every step under causal attention; with
-bidirectional attention an inner step would see the states after it; README, "Implementation notes").
+bidirectional attention an inner step would see the states after it; docs/implementation-notes.md).
 
     python pasta_csmart.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_csmart.py --domains all

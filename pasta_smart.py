@@ -5,7 +5,7 @@ state), inverse dynamics (the action before it) and random masked hindsight cont
 and k' states masked, the actions predicted, SMART's curriculum growing k and k'). As in SMART, every
 window serves all three terms (three forward passes a step); `--no-every-term` lets each window serve one
 of them, a third of the compute. Forward and inverse dynamics are predicted at the window's last
-transition only (SMART predicts them at every step under causal attention; README, "Implementation notes").
+transition only (SMART predicts them at every step under causal attention; docs/implementation-notes.md).
 
     python pasta_smart.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_smart.py --domains all
