@@ -4,8 +4,8 @@ The loss is the mean of three masked predictions, each masking a random fraction
 components instead of the whole modality: forward dynamics (components of the last state), inverse
 dynamics (components of the action before it, the states around it visible) and random masked hindsight
 control (components of exactly k actions and k' states, SMART's curriculum growing k and k'). As in
-SMART, every window serves all three terms (three forward passes a step); `--no-every-term` lets each
-window serve one of them, a third of the compute. Forward and inverse dynamics are predicted at the
+SMART, every window serves all three terms (the batch three times over, one pattern each: 3x the compute);
+`--no-every-term` lets each window serve one of them. Forward and inverse dynamics are predicted at the
 window's last transition only (SMART predicts them at every step under causal attention; with
 bidirectional attention an inner step would see the states after it; docs/implementation-notes.md).
 
@@ -56,7 +56,7 @@ class Args:
 
     # objective: the curriculum on k, k' follows SMART; the three losses have equal weight
     every_term: bool = True
-    """every window serves all three terms, one forward pass each, as in SMART; --no-every-term: each window serves one (a third of the compute)"""
+    """every window serves all three terms, as in SMART (the batch three times over: 3x the compute); --no-every-term: each window serves one"""
 
     # optimisation
     learning_rate: float = 3e-4

@@ -3,9 +3,10 @@
 The loss is the mean of three masked predictions on whole modality tokens: forward dynamics (the last
 state), inverse dynamics (the action before it) and random masked hindsight control (exactly k actions
 and k' states masked, the actions predicted, SMART's curriculum growing k and k'). As in SMART, every
-window serves all three terms (three forward passes a step); `--no-every-term` lets each window serve one
-of them, a third of the compute. Forward and inverse dynamics are predicted at the window's last
-transition only (SMART predicts them at every step under causal attention; docs/implementation-notes.md).
+window serves all three terms (the batch three times over, one pattern each: 3x the compute);
+`--no-every-term` lets each window serve one of them. Forward and inverse dynamics are predicted at the
+window's last transition only (SMART predicts them at every step under causal attention;
+docs/implementation-notes.md).
 
     python pasta_smart.py --domains all
     torchrun --standalone --nproc_per_node 2 pasta_smart.py --domains all
@@ -56,7 +57,7 @@ class Args:
 
     # objective: the curriculum on k, k' follows SMART; the three losses have equal weight
     every_term: bool = True
-    """every window serves all three terms, one forward pass each, as in SMART; --no-every-term: each window serves one (a third of the compute)"""
+    """every window serves all three terms, as in SMART (the batch three times over: 3x the compute); --no-every-term: each window serves one"""
 
     # optimisation
     learning_rate: float = 3e-4
