@@ -3,9 +3,11 @@
 The actor is a small head (one hidden layer of 512, GELU) on T(s_t), the embedding of the last observed
 token of a window that ends on s_t, tokenised exactly as in pre-training. `--finetune` keeps the
 transformer frozen (probe), trains its last block only (last-layer) or everything (full); `--baseline
-mlp` trains an MLP on raw normalised observations and `--baseline scratch` the same transformer from
-random weights. One run evaluates the standard task, Sensor Failure (each of 11 observation coordinates
-zeroed) and Dynamics Change (gravity x0.1, x0.25, x4, x10), all in one batched Brax rollout per seed.
+mlp` trains an MLP on raw normalised observations, `--baseline scratch` the same transformer from
+random weights and `--baseline random` a probe on it with random weights (does pre-training beat any
+random features?). One run evaluates the standard task, Sensor Failure (each of 11 observation
+coordinates zeroed) and Dynamics Change (gravity x0.1, x0.25, x4, x10), all in one batched Brax rollout
+per seed, and the same settings for two reference policies: zero torques and the dataset's mean action.
 
 The twin critics read the normalised raw observation and the action (`--critic-input representation`:
 T(s), detached, so that only the actor trains the transformer; docs/implementation-notes.md).
@@ -34,7 +36,7 @@ class Args:
     checkpoint: str | None = None
     """pre-trained checkpoint (any pasta_*.py); not needed with --baseline mlp"""
     baseline: str = "none"
-    """none (the checkpoint's representation), mlp (raw normalised observations) or scratch (its transformer, random weights, trained fully)"""
+    """none (the checkpoint's representation), mlp (raw normalised observations), scratch (its transformer, random weights, trained fully) or random (its transformer, random weights, frozen: the representation control)"""
     finetune: str = "probe"
     """probe (transformer frozen), last-layer (its last block trains) or full (everything trains)"""
     domain: str = "hopper"
@@ -100,8 +102,8 @@ class Args:
 
 
 def check_args(args: Args):
-    if args.baseline not in ("none", "mlp", "scratch"):
-        raise SystemExit(f"error: unknown --baseline {args.baseline!r}; valid: none, mlp, scratch")
+    if args.baseline not in ("none", "mlp", "scratch", "random"):
+        raise SystemExit(f"error: unknown --baseline {args.baseline!r}; valid: none, mlp, scratch, random")
     if args.finetune not in ("probe", "last-layer", "full"):
         raise SystemExit(f"error: unknown --finetune {args.finetune!r}; valid: probe, last-layer, full")
     if args.critic_input not in ("observation", "representation"):
@@ -303,7 +305,7 @@ if __name__ == "__main__":
         return {"window": {k: v.to(device) for k, v in windows(tokens, episode_start, ends).items()}}
 
     # probing freezes the transformer: compute T(s) once per dataset step when that is cheaper than per batch
-    cache = args.baseline == "none" and args.finetune == "probe" and len(obs) < args.num_steps * args.batch_size
+    cache = (args.baseline == "random" or args.baseline == "none" and args.finetune == "probe") and len(obs) < args.num_steps * args.batch_size
     features = None
 
     # transitions whose next state is the next dataset step: all but the last step of time-limited episodes (its
@@ -341,15 +343,17 @@ if __name__ == "__main__":
         encoder = None
         if args.baseline != "mlp":
             encoder, _ = load_checkpoint(args.checkpoint, device)
-            if args.baseline == "scratch":  # same architecture, random weights
-                encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
+            if args.baseline in ("scratch", "random"):  # same architecture, random weights (random: one draw for every seed)
+                with torch.random.fork_rng():
+                    torch.manual_seed(args.seed if args.baseline == "random" else seed)
+                    encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
         policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
         if cache and features is None:  # the same frozen weights for every seed
             features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
         if encoder is not None:
             core = encoder.core if modality else encoder
             trainable = {"probe": [], "last-layer": list(core.blocks[-1].parameters()),
-                         "full": list(encoder.parameters())}["full" if args.baseline == "scratch" else args.finetune]
+                         "full": list(encoder.parameters())}[{"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune)]
             for p in encoder.parameters():
                 p.requires_grad_(False)
             for p in trainable:
@@ -401,6 +405,16 @@ if __name__ == "__main__":
             scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean())})
             wandb.summary[f"{task}/{variant}/seed{seed}/score"] = float(score.mean())
 
+    # references in the same batched rollout: zero torques, and the dataset's mean action, held constant
+    references = {}
+    for ref, action in (("zero_action", np.zeros(spec.act_dim)), ("dataset_mean_action", act.mean(0))):
+        const = torch.as_tensor(action, dtype=torch.float32, device=device)
+        r = rollout(lambda obs: const.expand(len(obs), -1), env_reset, env_step, keep, args.seed, args.episode_length, spec, tokenizer, None,
+                    device).view(S, N).cpu().numpy()
+        references[ref] = {f"{task}/{variant}": {"return": float(x.mean()), "score": float(normalised_score(x, random_return, expert).mean())}
+                           for (task, variant, _, _), x in zip(settings, r)}
+        wandb.summary[f"references/{ref}/standard"] = references[ref]["standard/standard"]["score"]
+
     # IQM with 95% stratified bootstrap intervals over seeds and variants (rliable)
     from rliable import library as rly
     from rliable import metrics
@@ -418,10 +432,11 @@ if __name__ == "__main__":
     print(f"{'task':<18}{'IQM':>8}  95% CI            variants")
     for task, r in table.items():
         print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
+    print("references, standard task: " + ", ".join(f"{ref} {v['standard/standard']['score']:.3f}" for ref, v in references.items()))
     out = {"args": asdict(args), "algorithm": "td3bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune, "critic_input": args.critic_input,
            "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
            "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
-           "scores": scores, "iqm": table, "command": " ".join(sys.argv)}
+           "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "iqm": table, "command": " ".join(sys.argv)}
     with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)
     os.replace(os.path.join(run_dir, "scores.json.tmp"), os.path.join(run_dir, "scores.json"))

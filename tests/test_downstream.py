@@ -156,12 +156,21 @@ def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
         assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
 
 
-@pytest.mark.parametrize("baseline", ["mlp", "scratch"])
+@pytest.mark.parametrize("baseline", ["mlp", "scratch", "random"])
 def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
-    argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline == "scratch" else [])
-    _, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv)
+    argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline != "mlp" else [])
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv)
     check_scores(out)
     assert out["baseline"] == baseline
+    # the two reference policies, scored on every setting
+    assert set(out["references"]) == {"zero_action", "dataset_mean_action"}
+    assert all(len(v) == 16 and all(np.isfinite(x["score"]) for x in v.values()) for v in out["references"].values())
+    if baseline == "random":  # one random draw, frozen: the same weights in both seeds, not the checkpoint's
+        a, b = (torch.load(run_dir / f"policy_seed{s}.pt") for s in (1, 2))
+        before = torch.load(tiny_checkpoint, weights_only=False)["model"]
+        assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("encoder."))
+        assert not torch.equal(a["encoder.blocks.0.attn.qkv.weight"], before["blocks.0.attn.qkv.weight"])
+        assert not torch.equal(a["head.0.weight"], b["head.0.weight"])  # the heads train, one per seed
 
 
 def test_cached_representations_match_the_training_windows(tiny_checkpoint, synthetic_data):
