@@ -80,6 +80,8 @@ class Args:
     """validation batches (fixed windows and masks, the same for every pass)"""
     save_interval: int = 500
     """steps between checkpoints (one is always written at the end)"""
+    keep_checkpoints: bool = False
+    """also keep each of those checkpoints as checkpoint_<step>.pt (to measure zero-shot and downstream scores against pre-training steps)"""
     resume: str | None = None
     """checkpoint to continue from"""
     compile: bool = False
@@ -330,6 +332,8 @@ if __name__ == "__main__":
                 t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):
                 save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
+                if args.keep_checkpoints:
+                    save_checkpoint(os.path.join(run_dir, f"checkpoint_{step}.pt"), raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
     except KeyboardInterrupt:
         if master:
             save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
