@@ -67,6 +67,10 @@ class Args:
     """also evaluate at other gravities"""
     gravities: tuple[float, ...] = (0.1, 0.25, 4.0, 10.0)
     """gravity multipliers of the dynamics-change variants (paper: 0.1, 0.25, 4, 10)"""
+    val_interval: int = 100
+    """steps between held-out errors: the policy's action MSE on held-out episodes (the checkpoint's validation split), open loop"""
+    val_samples: int = 2048
+    """held-out steps the error is measured on (a fixed sample of them)"""
     bootstrap_reps: int = 2000
     """bootstrap resamples of the printed IQM intervals"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -245,6 +249,12 @@ if __name__ == "__main__":
               f"({'unknown' if zero_return is None else f'{zero_return:.0f}'}) returns; normalised scores of this dataset say little", file=sys.stderr)
     tokens = torch.from_numpy(common.step_tokens(tokenizer, obs, act))
     episode_start = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
+    # held-out episodes: the checkpoint's validation split (pre-training never saw them), else the same rule as pre-training's
+    first = np.flatnonzero(starts)
+    val_episodes = ckpt["val_episodes"][args.domain] if ckpt else np.sort(np.random.default_rng(0).permutation(len(first))[: max(1, round(0.1 * len(first)))])
+    held_out = np.isin(episode_start.numpy(), first[val_episodes])
+    train_steps = torch.from_numpy(np.flatnonzero(~held_out))
+    val_steps = torch.from_numpy(np.sort(np.random.default_rng(1).choice(np.flatnonzero(held_out), min(args.val_samples, int(held_out.sum())), replace=False)))
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
     modality = ckpt is not None and ckpt["tokenization"] == "modality"
     causal = ckpt is not None and ckpt["objective"] == "c-gpt"
@@ -262,6 +272,13 @@ if __name__ == "__main__":
         if features is not None:
             return {"features": features[ends].to(device)}
         return {"window": {k: v.to(device) for k, v in windows(tokens, episode_start, ends).items()}}
+
+    @torch.no_grad()
+    def held_out_error(policy):  # open loop: the policy's actions against the dataset's on held-out steps
+        policy.eval()
+        err = torch.cat([((policy(**inputs(e)) - torch.from_numpy(act[e.numpy()]).to(device)) ** 2).mean(1).float().cpu() for e in val_steps.split(256)])
+        policy.train()
+        return float(err.mean())
 
     # probing freezes the transformer: compute T(s) once per dataset step when that is cheaper than per batch
     cache = (args.baseline == "random" or args.baseline == "none" and args.finetune == "probe") and len(obs) < args.num_steps * args.batch_size
@@ -281,9 +298,10 @@ if __name__ == "__main__":
     env_reset, env_step = make_eval_env(spec, meta.get("backend", "positional"), np.repeat([g for _, _, g, _ in settings], N), args.episode_length)
     keep = sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim).to(device)
 
-    scores = []
+    scores, curves = [], {}  # curves[seed]: [step, training loss, held-out action MSE]
     for run in range(args.seeds):
         seed = args.seed + run
+        curves[seed] = []
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
         encoder = None
@@ -308,7 +326,7 @@ if __name__ == "__main__":
         optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=args.learning_rate)
         pbar = tqdm(range(args.num_steps), desc=f"BC seed {seed}")
         for step in pbar:
-            ends = torch.randint(len(obs), (args.batch_size,), generator=gen)
+            ends = train_steps[torch.randint(len(train_steps), (args.batch_size,), generator=gen)]
             loss = ((policy(**inputs(ends)) - torch.from_numpy(act[ends.numpy()]).to(device)) ** 2).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -316,6 +334,9 @@ if __name__ == "__main__":
             if step % 50 == 0 or step == args.num_steps - 1:
                 pbar.set_postfix(loss=f"{loss.item():.4f}")
                 wandb.log({f"seed{seed}/bc_loss": loss.item()}, step=run * args.num_steps + step)
+            if (step + 1) % args.val_interval == 0 or step == args.num_steps - 1:
+                curves[seed].append([step + 1, loss.item(), held_out_error(policy)])
+                wandb.log({f"seed{seed}/held_out_mse": curves[seed][-1][2]}, step=run * args.num_steps + step)
 
         torch.save(policy.state_dict(), os.path.join(run_dir, f"policy_seed{seed}.pt"))
         policy.eval()
@@ -323,7 +344,8 @@ if __name__ == "__main__":
                           None if args.baseline == "mlp" else windows, device).view(S, N).cpu().numpy()
         for (task, variant, _, _), r in zip(settings, returns):
             score = normalised_score(r, random_return, expert)
-            scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean())})
+            scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean()),
+                           "held_out_mse": curves[seed][-1][2]})
             wandb.summary[f"{task}/{variant}/seed{seed}/score"] = float(score.mean())
 
     # references in the same batched rollout: zero torques, and the dataset's mean action, held constant
@@ -354,10 +376,11 @@ if __name__ == "__main__":
     for task, r in table.items():
         print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
     print("references, standard task: " + ", ".join(f"{ref} {v['standard/standard']['score']:.3f}" for ref, v in references.items()))
+    print(f"held-out action MSE (open loop), mean over seeds: {np.mean([c[-1][2] for c in curves.values()]):.4f}")
     out = {"args": asdict(args), "algorithm": "bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune,
            "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
            "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
-           "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "iqm": table, "command": " ".join(sys.argv)}
+           "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "held_out_curves": curves, "iqm": table, "command": " ".join(sys.argv)}
     with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)
     os.replace(os.path.join(run_dir, "scores.json.tmp"), os.path.join(run_dir, "scores.json"))

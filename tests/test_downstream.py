@@ -13,7 +13,7 @@ from conftest import run_script
 
 TINY = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
         "--wandb-mode", "disabled"]
-FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50",
+FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50", "--val-interval", "3",
         "--wandb-mode", "disabled"]
 
 
@@ -138,6 +138,11 @@ def run_downstream(script, tmp_path, synthetic_data, *argv):
 def check_scores(out, seeds=(1, 2)):
     assert {(s["task"], s["seed"]) for s in out["scores"]} == {(t, s) for t in ("standard", "sensor_failure", "dynamics_change") for s in seeds}
     assert len(out["scores"]) == 16 * len(seeds) and all(np.isfinite(s["score"]) for s in out["scores"])
+    # the held-out (open-loop) action error beside each closed-loop score, and its curve
+    assert all(np.isfinite(s["held_out_mse"]) and s["held_out_mse"] == out["held_out_curves"][str(s["seed"])][-1][2] for s in out["scores"])
+    steps = out["args"]["num_steps"]
+    assert all([c[0] for c in curve] == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
+               for curve in out["held_out_curves"].values())
     assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
 
 
