@@ -1,4 +1,6 @@
-"""Turn many runs into the paper's tables and figures: Table 1, Table 2, Figures 2a, 2b, 3a and 3b.
+"""Turn many runs into the paper's tables and figures: Table 1, Table 2, Figures 2a, 2b, 3a and 3b, with
+the references beside them (random-feature probe, zero action, dataset-mean action, dataset mean return),
+and behaviour cloning's held-out error beside its closed-loop score (a table and bc_held_out_curves.png).
 
 Reads every `scores.json` (downstream_bc.py, downstream_td3bc.py) and `zeroshot.json` (zeroshot_eval.py)
 under `--runs`, groups them by what their configs say (never by run names), and writes markdown tables
@@ -39,19 +41,35 @@ class Args:
 
 
 def load_runs(root: str, exp_prefix: str = ""):
-    """(downstream score rows, zero-shot results): one row per (run, task, variant, seed)."""
-    rows, zeroshot = [], []
+    """(downstream score rows, zero-shot results): one row per (run, task, variant, seed) with its held-out
+    (open-loop) action error and curve, and rows of the references each run measured beside its policies
+    (method 'zero-action', 'dataset-mean-action', and 'dataset-return': the dataset's mean return,
+    normalised like a score)."""
+    rows, zeroshot, n_runs = [], [], 0
     for path in sorted(glob.glob(os.path.join(root, "**", "scores.json"), recursive=True)):
         run = json.load(open(path))
         if not run.get("args", {}).get("exp_name", "").startswith(exp_prefix):
             continue
         pre = run.get("pretrain_domains") or []
-        method = {"mlp": "mlp", "scratch": "scratch"}.get(run["baseline"], "pretrained")
+        method = {"mlp": "mlp", "scratch": "scratch", "random": "random features"}.get(run["baseline"], "pretrained")
+        curves = run.get("held_out_curves", {})
         for s in run["scores"]:
             rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method=method, objective=run.get("objective"),
                              tokenization=run.get("tokenization"), finetune=run["finetune"] if method == "pretrained" else None,
                              multi_domain=len(pre) > 1 if method == "pretrained" else None, task=s["task"], variant=s["variant"],
-                             seed=s["seed"], score=s["score"], run=path))
+                             seed=s["seed"], score=s["score"], held_out_mse=s.get("held_out_mse"), curve=curves.get(str(s["seed"])), run=path))
+        # the reference policies of the run's own rollouts, a row each with the run as its "seed": every run re-measures them
+        n_runs += 1
+        for ref, results in run.get("references", {}).items():
+            for key, r in results.items():
+                task, variant = key.split("/")
+                rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method=ref.replace("_", "-"), objective=None, tokenization=None,
+                                 finetune=None, multi_domain=None, task=task, variant=variant, seed=n_runs, score=r["score"], held_out_mse=None,
+                                 curve=None, run=path))
+        if run.get("dataset_mean_return") is not None and run.get("expert_return") is not None:
+            score = (run["dataset_mean_return"] - run["random_return"]) / (run["expert_return"] - run["random_return"])
+            rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method="dataset-return", objective=None, tokenization=None, finetune=None,
+                             multi_domain=None, task="standard", variant="standard", seed=n_runs, score=score, held_out_mse=None, curve=None, run=path))
     for path in sorted(glob.glob(os.path.join(root, "**", "zeroshot.json"), recursive=True)):
         z = json.load(open(path))
         if z.get("args", {}).get("exp_name", "").startswith(exp_prefix):
@@ -133,7 +151,35 @@ def tables(rows, reps, seed):
             others = [score_matrix(select(sel, method=m)) for m in ("mlp", "scratch")]
             others = [None if m is None else estimate(m, "mean", reps, seed) for m in others]
             lines.append(f"| {domain} | {task} | {multi} | {single} | {cell(others[0])} | {cell(others[1])} |")
+    lines += ["", "## References and controls", "",
+              "What a score means: the same normalised score for a probe on the transformer with random weights (frozen; the representation "
+              "control), for zero torques and for the dataset's mean action held constant (measured in every run's own rollouts, an interval "
+              "over runs), and the dataset's mean return (standard task).", "",
+              "| Domain | Task | Random-feature probe | Zero action | Dataset-mean action | Dataset mean return |", "| --- | --- | --- | --- | --- | --- |"]
+    for domain in DOMAINS:
+        for task, (algorithm, kind) in TASKS.items():
+            sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
+            mats = [score_matrix(select(sel, method=m)) for m in ("random features", "zero-action", "dataset-mean-action", "dataset-return")]
+            lines.append(f"| {domain} | {task} | " + " | ".join(cell(None if m is None else estimate(m, "mean", reps, seed)) for m in mats) + " |")
+    lines += ["", "## Open loop and closed loop (behaviour cloning, standard task)", "",
+              "The closed-loop score beside the policy's action MSE on held-out episodes (open loop, at the end of training, mean over seeds).", "",
+              "| Domain | Policy | Score | Held-out action MSE |", "| --- | --- | --- | --- |"]
+    for domain in DOMAINS:
+        sel = [r for r in select(rows, domain=domain, algorithm="bc", task="standard") if r["held_out_mse"] is not None]
+        for label, group in sorted(groups_of(sel).items()):
+            m = score_matrix(group)
+            lines.append(f"| {domain} | {label} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} | "
+                         f"{np.mean([r['held_out_mse'] for r in group]):.4f} |")
     return "\n".join(lines) + "\n"
+
+
+def groups_of(rows):
+    """{label: rows} of the policies in `rows`: 'objective fine-tuning' (plus 'single-domain') for pre-trained ones, else the baseline."""
+    out = {}
+    for r in rows:
+        label = r["method"] if r["method"] != "pretrained" else f"{r['objective']} {r['finetune']}" + ("" if r["multi_domain"] else " single-domain")
+        out.setdefault(label, []).append(r)
+    return out
 
 
 REFERENCES = ("dataset mean", "copy previous")
@@ -169,7 +215,8 @@ def zeroshot_table(zeroshot):
 
 
 def figures(rows, zeroshot, out, reps, seed):
-    """Figures 2a, 2b, 3a, 3b as PNG files; methods without runs are left out of a figure."""
+    """Figures 2a, 2b, 3a, 3b (the reference policies as black lines) and the held-out BC curves as PNG
+    files; methods without runs are left out of a figure."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -184,6 +231,11 @@ def figures(rows, zeroshot, out, reps, seed):
         fig, ax = plt.subplots(figsize=(6, 3))
         names = list(est)
         ax.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T, color="tab:blue")
+        for ref, style in (("zero-action", "--"), ("dataset-mean-action", ":")):
+            if (m := score_matrix(select(rows, method=ref))) is not None:
+                ax.axvline(estimate(m, "iqm", reps, seed)[0], color="k", linestyle=style, lw=1, label=ref.replace("-", " "))
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
         ax.set_xlabel("IQM of expert-normalised score (95% CI)")
         ax.set_title("Figure 2a: pre-training objectives, full fine-tuning")
         fig.tight_layout(), fig.savefig(os.path.join(out, "fig2a_objectives.png"), dpi=100), plt.close(fig)
@@ -216,16 +268,34 @@ def figures(rows, zeroshot, out, reps, seed):
         mats = {k: m for k, want in groups.items() if (m := score_matrix(select(rows, algorithm="bc", **want))) is not None}
         if not mats:
             continue
+        refs = {k: m for k in ("zero-action", "dataset-mean-action") if (m := score_matrix(select(rows, algorithm="bc", method=k))) is not None}
         np.random.seed(seed)
-        profiles, cis = rly.create_performance_profile(mats, taus, reps=reps)
+        profiles, cis = rly.create_performance_profile(mats | refs, taus, reps=reps)
         fig, ax = plt.subplots(figsize=(6, 4))
         for k in mats:
             ax.plot(taus, profiles[k], label=k)
             ax.fill_between(taus, cis[k][0], cis[k][1], alpha=0.15)
+        for k, style in zip(refs, ("--", ":")):  # the reference policies, as lines
+            ax.plot(taus, profiles[k], color="k", linestyle=style, lw=1, label=k.replace("-", " "))
         ax.set_xlabel("expert-normalised score τ"), ax.set_ylabel("fraction of runs with score > τ"), ax.legend()
         ax.set_title("Figure 3a: fine-tuning" if "3a" in name else "Figure 3b: pre-training data")
         fig.tight_layout(), fig.savefig(os.path.join(out, name), dpi=100), plt.close(fig)
         written.append(name)
+    # held-out (open-loop) action error of behaviour cloning against training steps, mean over seeds and domains
+    curves = {}
+    for label, group in groups_of([r for r in select(rows, algorithm="bc", task="standard") if r["curve"]]).items():
+        for r in {(r["run"], r["seed"]): r for r in group}.values():
+            for step, _, mse in r["curve"]:
+                curves.setdefault(label, {}).setdefault(step, []).append(mse)
+    if curves:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for label, by_step in sorted(curves.items()):
+            steps = sorted(by_step)
+            ax.plot(steps, [np.mean(by_step[k]) for k in steps], marker=".", label=label)
+        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_yscale("log"), ax.legend(fontsize=7)
+        ax.set_title("Behaviour cloning: held-out error")
+        fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
+        written.append("bc_held_out_curves.png")
     return written
 
 

@@ -11,13 +11,21 @@ from conftest import run_script
 
 
 def write_run(folder, name, algorithm, domain, baseline="none", finetune="full", objective="c-bert", tokenization="component",
-              pretrain=("halfcheetah", "hopper", "walker2d", "ant"), scores=None, exp_name="study-x"):
+              pretrain=("halfcheetah", "hopper", "walker2d", "ant"), scores=None, exp_name="study-x", extra=None):
     d = folder / name
     d.mkdir(parents=True)
     rows = [{"task": t, "variant": v, "seed": s, "score": float(x), "return": 0.0} for (t, v, s), x in scores.items()]
     json.dump({"args": {"exp_name": exp_name}, "algorithm": algorithm, "domain": domain, "baseline": baseline, "finetune": finetune,
                "objective": None if baseline == "mlp" else objective, "tokenization": None if baseline == "mlp" else tokenization,
-               "pretrain_domains": None if baseline == "mlp" else list(pretrain), "scores": rows}, open(d / "scores.json", "w"))
+               "pretrain_domains": None if baseline == "mlp" else list(pretrain), "scores": rows} | (extra or {}), open(d / "scores.json", "w"))
+
+
+def section(md, title):
+    """The lines of the markdown section whose heading starts with `title`."""
+    lines = md.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("## " + title)) + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return lines[start:end]
 
 
 def sensor_scores(rng, seeds=(1, 2, 3)):
@@ -47,7 +55,7 @@ def test_cells_equal_rliable_on_the_same_arrays(tmp_path):
     cells = [c.strip() for c in line.split("|")[1:-1]]
     assert cells[3] == "—"  # no modality-level run: missing, not filled in
     assert cells[2] != "—"  # the MLP baseline is there
-    assert all(c.count("—") == 3 for c in md.splitlines() if c.startswith("| ant | IL"))  # nothing at all for ant
+    assert all(c.count("—") == 3 for c in section(md, "Table 1") if c.startswith("| ant | IL"))  # nothing at all for ant
 
 
 def test_best_of_objectives_and_missing_table2(tmp_path):
@@ -137,3 +145,39 @@ def test_dataset_report(synthetic_data, tmp_path):
     lines = md.splitlines()
     assert len(lines) == 2 + 4 and lines[2] == "| halfcheetah | 360 | 6 (0) | 60 | 60 | 100 | 20 | 0 | 1 x 360 | positional | 1 min |"
     assert (tmp_path / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_references_controls_and_held_out_error(tmp_path):
+    rng = np.random.default_rng(5)
+    runs = {}
+    for name, baseline in (("bert", "none"), ("mlp", "mlp"), ("rand", "random")):  # path order
+        scores = sensor_scores(rng, seeds=(1, 2))
+        mse = {1: rng.uniform(0.1, 1), 2: rng.uniform(0.1, 1)}
+        refs = {ref: {f"{t}/{v}": {"return": 0.0, "score": float(rng.uniform(-0.2, 0.3))} for t, v, s in scores if s == 1}
+                for ref in ("zero_action", "dataset_mean_action")}
+        write_run(tmp_path, name, "bc", "hopper", baseline=baseline, finetune="probe", scores=scores,
+                  extra={"references": refs, "held_out_curves": {str(s): [[10, 1.0, 2 * m], [20, 0.5, m]] for s, m in mse.items()},
+                         "dataset_mean_return": 700.0, "expert_return": 1000.0, "random_return": 100.0})
+        data = json.load(open(tmp_path / name / "scores.json"))
+        for row in data["scores"]:
+            row["held_out_mse"] = mse[row["seed"]]
+        json.dump(data, open(tmp_path / name / "scores.json", "w"))
+        runs[name] = (mse, refs)
+    rows, _ = report.load_runs(str(tmp_path))
+    # a random-feature probe is a control, never a pre-trained model
+    assert {r["run"].split("/")[-2] for r in report.select(rows, method="pretrained")} == {"bert"}
+    md = report.tables(rows, 300, 0)
+    refs = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
+            for line in section(md, "References") if line.startswith(("| hopper", "| ant"))}
+    rand = report.estimate(report.score_matrix(report.select(rows, method="random features", task="sensor_failure")), "mean", 300, 0)
+    variants = sorted(f"sensor_{i}" for i in range(11))
+    zero = np.array([[runs[n][1]["zero_action"][f"sensor_failure/{v}"]["score"] for v in variants] for n in ("bert", "mlp", "rand")])  # a run a row
+    assert refs[("hopper", "Sensor failure")][:2] == [report.cell(rand), report.cell(report.estimate(zero, "mean", 300, 0))]
+    assert refs[("hopper", "Sensor failure")][3] == "—"  # the dataset's mean return is a standard-task reference
+    assert refs[("hopper", "IL")][3] == "0.667 [0.667, 0.667]"  # (700 - 100) / (1000 - 100), in every run
+    assert refs[("ant", "IL")] == ["—"] * 4  # no run there: missing, not filled in
+    open_loop = {c[1]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Open loop") if line.startswith("| hopper"))}
+    assert set(open_loop) == {"c-bert probe", "random features", "mlp"}
+    assert open_loop["mlp"][3] == f"{np.mean(list(runs['mlp'][0].values())):.4f}"
+    written = report.figures(rows, [], str(tmp_path), 100, 0)
+    assert "bc_held_out_curves.png" in written and (tmp_path / "bc_held_out_curves.png").read_bytes()[:4] == b"\x89PNG"
