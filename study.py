@@ -162,6 +162,7 @@ def plan(args: Args):
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
         jobs += [("downstream_bc.py", "c-bert", d, "full", "none"), ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
                  ("downstream_bc.py", None, None, "full", "mlp")]  # Table 2, Figure 3b
+        jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")]  # the representation control: a probe on random weights
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
         for name, obj, dom, ft, baseline in jobs:
             if name[len("downstream_"):-3] not in tasks or (baseline != "mlp" and (obj, dom) not in checkpoints):

@@ -23,8 +23,8 @@ def test_dry_run_lists_and_skips(tmp_path):
     args = study.Args(runs_dir=str(runs), domains="hopper")
     steps = study.plan(args)
     names = [n for n, _, _, _ in steps]
-    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 14 downstream runs, the report
-    assert len(steps) == 7 + 7 + 14 + 1 and names[-1] == "report"
+    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 15 downstream runs, the report
+    assert len(steps) == 7 + 7 + 15 + 1 and names[-1] == "report"
     assert all(s == "todo" for _, _, s, _ in steps[:-1])
     done = fake_pretrain(runs, "study-c-bert-multi", 10, 10)
     partial = fake_pretrain(runs, "study-c-gpt-multi", 4, 10)
@@ -40,7 +40,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "29 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "30 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -63,6 +63,7 @@ def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
     steps = {n: needs for n, _, _, needs in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper"))}
     assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
     assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
+    assert steps["downstream_bc hopper: random"] == ["pretrain c-bert on all"]  # the random-feature probe uses the architecture
     assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report"}
     some = {n for n, _, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))}
     assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
