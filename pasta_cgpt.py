@@ -63,6 +63,8 @@ class Args:
     """windows per step, across all processes (paper: 4096)"""
     epochs: float = 2.0
     """passes over the training tokens (paper: 3)"""
+    steps: int = 0
+    """optimizer steps of the run, instead of --epochs (0: as many as --epochs make)"""
 
     # bookkeeping
     eval_interval: int = 100
@@ -218,7 +220,7 @@ if __name__ == "__main__":
                                                           find_unused_parameters=TOKENIZATION == "modality")  # absent domains
 
     train_tokens = sum(len(d["train_ends"]) * common.DOMAINS[n].step_len for n, d in data.items())
-    total_steps = max(1, math.ceil(args.epochs * train_tokens / (args.batch_size * args.context_len)))
+    total_steps = args.steps or max(1, math.ceil(args.epochs * train_tokens / (args.batch_size * args.context_len)))
     local_batch = args.batch_size // world
     val_gen = torch.Generator().manual_seed(12345)  # the same validation windows and masks at every pass
     val_batches = [sample_batch(data, "val", local_batch, tokenizer, args, val_gen) for _ in range(args.eval_batches)]

@@ -188,10 +188,11 @@ REFERENCES = ("dataset mean", "copy previous")
 def zeroshot_errors(zeroshot):
     """{objective or reference: {task: (mean, ci_low, ci_high)}} of the multi-domain models' modality
     prediction (MSE in mu-law space): the mean over domains of the per-domain means and CI bounds; the
-    references (dataset mean, copy previous) on the same samples."""
+    references (dataset mean, copy previous) on the same samples. Kept intermediate checkpoints
+    (checkpoint_<step>.pt, the pre-training budget curve) are left out."""
     found = {}
     for z in zeroshot:
-        if len(z.get("pretrain_domains") or DOMAINS) < 2:
+        if len(z.get("pretrain_domains") or DOMAINS) < 2 or kept_step(z) is not None:  # multi-domain final models only
             continue
         for key, r in z["results"].items():
             _, task, form = key.split("/")
@@ -201,6 +202,42 @@ def zeroshot_errors(zeroshot):
                         found.setdefault(name, {}).setdefault(task, []).append(r[field]["mse_mu_law"])
     return {name: {task: tuple(float(np.mean([v[k] for v in ests])) for k in ("mean", "ci_low", "ci_high")) for task, ests in tasks.items()}
             for name, tasks in found.items()}
+
+
+def kept_step(z):
+    """The step of a zero-shot result's checkpoint if it is a kept one (checkpoint_<step>.pt), else None."""
+    name = os.path.basename(z.get("checkpoint", "checkpoint.pt"))
+    return int(name[len("checkpoint_"):-3]) if name.startswith("checkpoint_") else None
+
+
+def budget_curves(zeroshot):
+    """{(objective, run folder): [(step, val CE, {task: MSE} of the modality predictions, mean over domains)]} of the
+    kept checkpoints of a pre-training run, the validation CE read from that run's metrics.jsonl at the same step."""
+    curves = {}
+    for z in zeroshot:
+        if (step := kept_step(z)) is None:
+            continue
+        run = os.path.dirname(z["checkpoint"])
+        records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))] if os.path.exists(os.path.join(run, "metrics.jsonl")) else []
+        val = next((r["val/loss"] for r in records if r.get("step") == step and "val/loss" in r), None)
+        errs = {}
+        for key, r in z["results"].items():
+            if key.endswith("/modality"):
+                errs.setdefault(key.split("/")[1], []).append(r["model"]["mse_mu_law"]["mean"])
+        curves.setdefault((z["objective"], run), []).append((step, val, {t: float(np.mean(v)) for t, v in errs.items()}))
+    return {k: sorted(v) for k, v in sorted(curves.items())}
+
+
+def budget_table(zeroshot):
+    """Markdown of the pre-training budget curve (`budget_curves`)."""
+    lines = ["## Pre-training budget: validation CE and zero-shot error against pre-training steps", "",
+             "Kept checkpoints of one longer run per objective (the learning rate there is mid-schedule); zero-shot MSE of the modality "
+             "predictions in mu-law space, mean over domains.", "", "| Model | Step | Val CE | AP | FP | IP |", "| --- | --- | --- | --- | --- | --- |"]
+    for (objective, _), curve in budget_curves(zeroshot).items():
+        for step, val, errs in curve:
+            lines.append(f"| {objective} | {step} | {'—' if val is None else f'{val:.3f}'} | " + " | ".join(
+                f"{errs[t]:.4f}" if t in errs else "—" for t in ("AP", "FP", "IP")) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def zeroshot_table(zeroshot):
@@ -281,6 +318,24 @@ def figures(rows, zeroshot, out, reps, seed):
         ax.set_title("Figure 3a: fine-tuning" if "3a" in name else "Figure 3b: pre-training data")
         fig.tight_layout(), fig.savefig(os.path.join(out, name), dpi=100), plt.close(fig)
         written.append(name)
+    # the pre-training budget: validation CE and zero-shot FP / IP error against steps, the zero-shot references as lines
+    if curves := budget_curves(zeroshot):
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+        for i, ((objective, _), curve) in enumerate(curves.items()):
+            steps = [c[0] for c in curve]
+            axes[0].plot(steps, [np.nan if c[1] is None else c[1] for c in curve], marker=".", color=f"C{i}", label=objective)
+            for task, style in (("FP", "-"), ("IP", "--")):
+                axes[1].plot(steps, [c[2].get(task, np.nan) for c in curve], marker=".", color=f"C{i}", linestyle=style, label=f"{objective} {task}")
+        errs = zeroshot_errors(zeroshot)
+        for ref, color in zip(REFERENCES, ("0.3", "0.6")):
+            for task, style in (("FP", "-"), ("IP", "--")):
+                if task in errs.get(ref, {}):
+                    axes[1].axhline(errs[ref][task][0], color=color, linestyle=style, lw=1, label=f"{ref} {task}")
+        axes[0].set_xlabel("pre-training step"), axes[0].set_ylabel("validation CE"), axes[0].legend(fontsize=7)
+        axes[1].set_xlabel("pre-training step"), axes[1].set_ylabel("zero-shot MSE, mu-law space"), axes[1].legend(fontsize=6)
+        fig.suptitle("Pre-training budget"), fig.tight_layout()
+        fig.savefig(os.path.join(out, "pretraining_budget.png"), dpi=100), plt.close(fig)
+        written.append("pretraining_budget.png")
     # held-out (open-loop) action error of behaviour cloning against training steps, mean over seeds and domains
     curves = {}
     for label, group in groups_of([r for r in select(rows, algorithm="bc", task="standard") if r["curve"]]).items():
@@ -350,7 +405,8 @@ if __name__ == "__main__":
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
     os.makedirs(args.out, exist_ok=True)
-    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "")
+    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + \
+        ("\n" + budget_table(zeroshot) if budget_curves(zeroshot) else "")
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
     written = figures(rows, zeroshot, args.out, args.reps, args.seed)

@@ -15,6 +15,7 @@ independent steps run at the same time.
 import fcntl
 import glob
 import json
+import math
 import os
 import signal
 import subprocess
@@ -57,8 +58,9 @@ class Args:
     """where the report goes"""
     objectives: str = "all"
     """pre-training objectives to include (comma-separated: c-gpt, c-bert, c-mtm, c-smart, mtm, smart), or all"""
-    tasks: str = "pretrain,zeroshot,bc,td3bc"
-    """parts of the study to include (the report always runs last)"""
+    tasks: str = "pretrain,zeroshot,bc,td3bc,budget"
+    """parts of the study to include (the report always runs last); budget: one longer C-GPT and C-BERT run each, its kept
+    checkpoints evaluated zero-shot (validation CE and FP / IP error against pre-training steps)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
     launcher: str = "local"
@@ -89,15 +91,16 @@ class Args:
 
 BUDGETS = {
     "demo": {"pretrain": ["--epochs", "2"], "downstream": ["--num-steps", "200", "--batch-size", "64", "--num-eval-envs", "1", "--seeds", "2"],
-             "zeroshot": ["--num-samples", "64"]},
+             "zeroshot": ["--num-samples", "64"], "budget": (3000, 500)},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
-              "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"]},
+              "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"],
+              "budget": (100000, 10000)},
     "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
                            "--wandb-mode", "disabled"],
               "downstream": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
                              "--wandb-mode", "disabled"],
-              "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"]},
-}
+              "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2)},
+}  # budget: (steps of the longer run, steps between its kept checkpoints)
 PAPER_STEPS = {"downstream_bc.py": ["--num-steps", "80000"], "downstream_td3bc.py": ["--num-steps", "140000"]}
 
 
@@ -151,6 +154,20 @@ def plan(args: Args):
         if "pretrain" in tasks or state == "done":
             steps.append((f"pretrain {obj} on {dom}", cmd, state, []))
             checkpoints[(obj, dom)] = os.path.join(run, "checkpoint.pt") if run else f"<{exp} checkpoint>"
+    total, every = b["budget"]
+    for obj in [o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks]:  # one longer run, its checkpoints kept
+        exp = f"study-budget-{obj}"
+        run = find_run(args.runs_dir, exp)
+        state = pretrain_state(run)
+        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, *b["pretrain"],
+               "--steps", str(total), "--save-interval", str(every), "--keep-checkpoints", "--eval-interval", str(math.gcd(100, every))]  # val CE at each kept step
+        steps.append((f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, []))
+        for k in [*range(every, total, every), total]:
+            zexp = f"study-budget-zeroshot-{obj}-{k}"
+            zrun = find_run(args.runs_dir, zexp)
+            steps.append((f"zero-shot {obj} budget step {k}", [sys.executable, script("zeroshot_eval.py"), "--checkpoint",
+                          os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>", "--exp-name", zexp, *b["zeroshot"]],
+                          "done" if zrun and os.path.exists(os.path.join(zrun, "zeroshot.json")) else "todo", [f"pretrain {obj} budget"]))
     for (obj, dom), ckpt in checkpoints.items():
         exp = f"study-zeroshot-{obj}-{dom}"
         if "zeroshot" in tasks:
@@ -347,8 +364,8 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc")]:
-        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc")
+    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc", "budget")]:
+        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc, budget")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
         raise SystemExit(f"error: --slurm-extra takes KEY=VALUE, got {bad[0]!r}")
     steps = plan(args)

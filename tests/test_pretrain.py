@@ -220,14 +220,14 @@ def test_tiny_run_writes_a_loadable_checkpoint(script, synthetic_data, tmp_path)
         assert np.isfinite(records[-1][key]), key
 
 
-def test_kept_checkpoints(synthetic_data, tmp_path):
-    proc = run_script("pasta_cgpt.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "2", "--save-interval", "10",
+def test_kept_checkpoints_and_a_budget_in_steps(synthetic_data, tmp_path):
+    proc = run_script("pasta_cgpt.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--steps", "25", "--save-interval", "10",
                       "--keep-checkpoints", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
-    total = json.load(open(run_dir / "config.json"))["total_steps"]
+    assert json.load(open(run_dir / "config.json"))["total_steps"] == 25  # --steps overrides --epochs (2 by default)
     kept = sorted(int(p.stem.split("_")[1]) for p in run_dir.glob("checkpoint_*.pt"))
-    assert kept == sorted(set(range(10, total + 1, 10)) | {total})
+    assert kept == [10, 20, 25]
     assert all(torch.load(run_dir / f"checkpoint_{s}.pt", weights_only=False)["step"] == s for s in kept)
 
 

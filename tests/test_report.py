@@ -181,3 +181,24 @@ def test_references_controls_and_held_out_error(tmp_path):
     assert open_loop["mlp"][3] == f"{np.mean(list(runs['mlp'][0].values())):.4f}"
     written = report.figures(rows, [], str(tmp_path), 100, 0)
     assert "bc_held_out_curves.png" in written and (tmp_path / "bc_held_out_curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_pretraining_budget_curve_from_kept_checkpoints(tmp_path):
+    run = tmp_path / "all__study-budget-c-gpt__1__1"
+    run.mkdir()
+    val = {100: 5.0, 200: 4.5, 300: 4.2}
+    (run / "metrics.jsonl").write_text("".join(json.dumps({"step": k, "train/loss": 9.0} | {"val/loss": v}) + "\n" for k, v in val.items()))
+
+    def zs(checkpoint, fp, objective="c-gpt"):
+        def r(m):
+            return {"model": {"mse_mu_law": {"mean": m, "ci_low": m, "ci_high": m}}}
+        return {"objective": objective, "checkpoint": str(checkpoint), "pretrain_domains": list(report.DOMAINS),
+                "results": {"hopper/FP/modality": r(fp), "ant/FP/modality": r(fp + 0.2), "hopper/FP/component": r(9.0)}}
+    zeroshot = [zs(run / f"checkpoint_{k}.pt", 1.0 / k) for k in (300, 100, 200)] + [zs(tmp_path / "final" / "checkpoint.pt", 0.5, "c-bert")]
+    curves = report.budget_curves(zeroshot)
+    assert list(curves) == [("c-gpt", str(run))]  # the final model is not on a budget curve
+    assert [(s, v) for s, v, _ in curves[("c-gpt", str(run))]] == [(100, 5.0), (200, 4.5), (300, 4.2)]  # sorted, val CE at the same step
+    assert curves[("c-gpt", str(run))][0][2] == {"FP": float(np.mean([1.0 / 100, 1.0 / 100 + 0.2]))}  # modality form, mean over domains
+    assert "| c-gpt | 200 | 4.500 | — | 0.1050 | — |" in report.budget_table(zeroshot)
+    assert set(report.zeroshot_errors(zeroshot)) == {"c-bert"}  # kept checkpoints stay out of Figure 2b
+    assert "pretraining_budget.png" in report.figures([], zeroshot, str(tmp_path), 50, 0)

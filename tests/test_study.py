@@ -23,8 +23,13 @@ def test_dry_run_lists_and_skips(tmp_path):
     args = study.Args(runs_dir=str(runs), domains="hopper")
     steps = study.plan(args)
     names = [n for n, _, _, _ in steps]
-    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 15 downstream runs, the report
-    assert len(steps) == 7 + 7 + 15 + 1 and names[-1] == "report"
+    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 15 downstream runs, the report, and the
+    # pre-training budget: one longer C-GPT and C-BERT run (3000 steps at demo scale), a zero-shot of each kept checkpoint
+    assert len(steps) == 7 + 7 + 15 + 1 + 2 * (1 + 6) and names[-1] == "report"
+    budget = {n: (c, needs) for n, c, _, needs in steps if "budget" in n}
+    assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "3000", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
+    assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 3001, 500)]
+    assert all(needs == ["pretrain c-gpt budget"] for n, (_, needs) in budget.items() if n.startswith("zero-shot c-gpt"))
     assert all(s == "todo" for _, _, s, _ in steps[:-1])
     done = fake_pretrain(runs, "study-c-bert-multi", 10, 10)
     partial = fake_pretrain(runs, "study-c-gpt-multi", 4, 10)
@@ -38,9 +43,12 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: c-bert (all, full)"][1] == "done"
     assert str(done / "checkpoint.pt") in steps["downstream_bc hopper: c-bert (all, probe)"][0]
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
+    budget = fake_pretrain(runs, "study-budget-c-bert", 3000, 3000)
+    assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
+    assert {n: c for n, c, _, _ in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "30 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "44 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
