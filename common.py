@@ -202,22 +202,24 @@ def token_store(dataset_path: str, tokenizer: Tokenizer, domain: str):
             raise ValueError(f"{dataset_path}: empty, or the first step does not start an episode")
         if tokenizer.vocab_size > 65536:
             raise ValueError("a uint16 token store needs a vocabulary of at most 65536 tokens")
-        tokens = np.lib.format.open_memmap(tok_path + ".tmp", mode="w+", dtype=np.uint16, shape=(len(obs), spec.step_len))
+        tmp = f".{os.getpid()}.tmp"  # one writer's own files: processes that build the same store at once never collide
+        tokens = np.lib.format.open_memmap(tok_path + tmp, mode="w+", dtype=np.uint16, shape=(len(obs), spec.step_len))
         try:
             for i in range(0, len(obs), 1 << 20):  # in chunks: the store may be larger than memory
                 tokens[i : i + (1 << 20)] = step_tokens(tokenizer, obs[i : i + (1 << 20)], act[i : i + (1 << 20)])
         except ValueError as e:
             del tokens
-            os.remove(tok_path + ".tmp")
+            os.remove(tok_path + tmp)
             raise ValueError(f"{dataset_path}: {e}")
         tokens.flush()
         del tokens
-        np.save(ep_path + ".tmp.npy", np.flatnonzero(starts)[np.cumsum(starts) - 1].astype(np.int64))
-        os.replace(tok_path + ".tmp", tok_path)
-        os.replace(ep_path + ".tmp.npy", ep_path)
-        with open(meta_path + ".tmp", "w") as f:
+        with open(ep_path + tmp, "wb") as f:
+            np.save(f, np.flatnonzero(starts)[np.cumsum(starts) - 1].astype(np.int64))
+        os.replace(tok_path + tmp, tok_path)  # atomic; a concurrent writer's identical copy may replace it again
+        os.replace(ep_path + tmp, ep_path)
+        with open(meta_path + tmp, "w") as f:
             json.dump(meta, f)
-        os.replace(meta_path + ".tmp", meta_path)  # written last: its presence marks a complete store
+        os.replace(meta_path + tmp, meta_path)  # written last: its presence marks a complete store
     # copy-on-write maps: writable views for torch, the files never change
     return np.load(tok_path, mmap_mode="c"), np.load(ep_path, mmap_mode="c")
 

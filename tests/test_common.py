@@ -313,3 +313,27 @@ def test_token_store_rejects_bad_datasets(tmp_path):
     with pytest.raises(ValueError, match="cannot read dataset"):
         common.token_store(str(tmp_path / "bad.npz"), Tokenizer(), "hopper")
     assert not (tmp_path / "bad.tokens.json").exists()
+
+
+def test_token_store_built_by_several_processes_at_once(tmp_path):
+    """Jobs that start together (study.py's submitit launcher) build one dataset's store side by side."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from conftest import write_synthetic_dataset
+
+    write_synthetic_dataset(str(tmp_path), "hopper", episodes=100, length=1000)
+    path = str(tmp_path / "hopper.npz")
+    start = time.time() + 6  # every process past its imports before any begins
+    code = ("import sys, time, common; time.sleep(max(0, float(sys.argv[2]) - time.time()));"
+            "common.token_store(sys.argv[1], common.Tokenizer(), 'hopper')")
+    procs = [subprocess.Popen([sys.executable, "-c", code, path, str(start)], stderr=subprocess.PIPE, text=True,
+                              cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) for _ in range(3)]
+    errors = [p.communicate()[1] for p in procs]
+    assert all(p.returncode == 0 for p in procs), errors
+    d = np.load(path)
+    tokens, _ = common.token_store(path, Tokenizer(), "hopper")
+    np.testing.assert_array_equal(tokens, common.step_tokens(Tokenizer(), d["observations"], d["actions"]))
+    assert not list(tmp_path.glob("*.tmp*"))
