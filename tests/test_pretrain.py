@@ -257,7 +257,7 @@ def test_an_empty_loss_term_is_skipped(synthetic_data, tmp_path):
 
 def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path):
     """Ctrl-C a run, resume it: it ends with the weights of the same run left alone (its batches continue, not restart)."""
-    argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--eval-interval", "10", "--epochs", "60"]
+    argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--eval-interval", "10", "--epochs", "150"]  # long enough to be stopped midway on a busy machine
     whole = tmp_path / "whole"
     whole.mkdir()
     assert run_script("pasta_cbert.py", *argv, cwd=whole).returncode == 0

@@ -128,9 +128,12 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     import time
 
     job = study.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path))
-    script = "import time\ntry:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n"
+    script = ("import time\ntry:\n    open('ready', 'w').close()\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
+              "    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n")
     job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path)
-    time.sleep(1.0)  # the child is in its sleep
+    deadline = time.time() + 60
+    while not (tmp_path / "ready").exists() and time.time() < deadline:  # the child is in its sleep, however slow its start
+        time.sleep(0.05)
     resubmission = job.checkpoint()
     assert job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"  # it saved, as a pre-training does on Ctrl-C
     again = resubmission.function
