@@ -230,7 +230,8 @@ class StepJob:
         record = {"name": self.name, "command": " ".join(cmd[1:]), "start": time.time(), "job_id": submitit.JobEnvironment().job_id}
         print(f"[{self.name}]\n$ {record['command']}", flush=True)
         env = os.environ if self.gpus is None else dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, self.gpus)))
-        self._proc = subprocess.Popen(cmd, env=env)
+        # Ctrl-C must reach the command even where this job inherited it ignored (a study started with `nohup ... &`)
+        self._proc = subprocess.Popen(cmd, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         record.update(returncode=self._proc.wait(), end=time.time())
         os.makedirs(os.path.join(self.args.log_dir, "steps"), exist_ok=True)
         with open(os.path.join(self.args.log_dir, "steps", slug(self.name) + ".json"), "w") as f:

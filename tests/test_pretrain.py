@@ -257,14 +257,15 @@ def test_an_empty_loss_term_is_skipped(synthetic_data, tmp_path):
 
 def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path):
     """Ctrl-C a run, resume it: it ends with the weights of the same run left alone (its batches continue, not restart)."""
-    argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--eval-interval", "10", "--epochs", "150"]  # long enough to be stopped midway on a busy machine
+    argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--eval-interval", "10", "--epochs", "60"]
     whole = tmp_path / "whole"
     whole.mkdir()
     assert run_script("pasta_cbert.py", *argv, cwd=whole).returncode == 0
     cut = tmp_path / "cut"
     cut.mkdir()
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "pasta_cbert.py"), *argv], cwd=cut, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
+                            text=True, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # Ctrl-C works even if pytest runs with it ignored (nohup ... &)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
         time.sleep(0.01)

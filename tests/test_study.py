@@ -123,6 +123,7 @@ def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data
 
 def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(tmp_path):
     import pickle
+    import signal
     import subprocess
     import sys
     import time
@@ -130,7 +131,7 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     job = study.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path))
     script = ("import time\ntry:\n    open('ready', 'w').close()\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
               "    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n")
-    job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path)
+    job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as StepJob starts it
     deadline = time.time() + 60
     while not (tmp_path / "ready").exists() and time.time() < deadline:  # the child is in its sleep, however slow its start
         time.sleep(0.05)
