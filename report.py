@@ -53,23 +53,20 @@ def load_runs(root: str, exp_prefix: str = ""):
         pre = run.get("pretrain_domains") or []
         method = {"mlp": "mlp", "scratch": "scratch", "random": "random features"}.get(run["baseline"], "pretrained")
         curves = run.get("held_out_curves", {})
+        def row(method, task, variant, seed, score, **policy):
+            return dict(algorithm=run["algorithm"], domain=run["domain"], method=method, task=task, variant=variant, seed=seed, score=score, run=path,
+                        **(dict(objective=None, tokenization=None, finetune=None, multi_domain=None, held_out_mse=None, curve=None) | policy))
         for s in run["scores"]:
-            rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method=method, objective=run.get("objective"),
-                             tokenization=run.get("tokenization"), finetune=run["finetune"] if method == "pretrained" else None,
-                             multi_domain=len(pre) > 1 if method == "pretrained" else None, task=s["task"], variant=s["variant"],
-                             seed=s["seed"], score=s["score"], held_out_mse=s.get("held_out_mse"), curve=curves.get(str(s["seed"])), run=path))
+            rows.append(row(method, s["task"], s["variant"], s["seed"], s["score"], objective=run.get("objective"), tokenization=run.get("tokenization"),
+                            finetune=run["finetune"] if method == "pretrained" else None, multi_domain=len(pre) > 1 if method == "pretrained" else None,
+                            held_out_mse=s.get("held_out_mse"), curve=curves.get(str(s["seed"]))))
         # the reference policies of the run's own rollouts, a row each with the run as its "seed": every run re-measures them
         n_runs += 1
         for ref, results in run.get("references", {}).items():
-            for key, r in results.items():
-                task, variant = key.split("/")
-                rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method=ref.replace("_", "-"), objective=None, tokenization=None,
-                                 finetune=None, multi_domain=None, task=task, variant=variant, seed=n_runs, score=r["score"], held_out_mse=None,
-                                 curve=None, run=path))
+            rows += [row(ref.replace("_", "-"), *key.split("/"), n_runs, r["score"]) for key, r in results.items()]
         if run.get("dataset_mean_return") is not None and run.get("expert_return") is not None:
             score = (run["dataset_mean_return"] - run["random_return"]) / (run["expert_return"] - run["random_return"])
-            rows.append(dict(algorithm=run["algorithm"], domain=run["domain"], method="dataset-return", objective=None, tokenization=None, finetune=None,
-                             multi_domain=None, task="standard", variant="standard", seed=n_runs, score=score, held_out_mse=None, curve=None, run=path))
+            rows.append(row("dataset-return", "standard", "standard", n_runs, score))
     for path in sorted(glob.glob(os.path.join(root, "**", "zeroshot.json"), recursive=True)):
         z = json.load(open(path))
         if z.get("args", {}).get("exp_name", "").startswith(exp_prefix):
@@ -229,11 +226,13 @@ def budget_curves(zeroshot):
 
 
 def budget_table(zeroshot):
-    """Markdown of the pre-training budget curve (`budget_curves`)."""
-    lines = ["## Pre-training budget: validation CE and zero-shot error against pre-training steps", "",
+    """Markdown of the pre-training budget curve (`budget_curves`), after a blank line; empty without kept checkpoints."""
+    if not (curves := budget_curves(zeroshot)):
+        return ""
+    lines = ["", "## Pre-training budget: validation CE and zero-shot error against pre-training steps", "",
              "Kept checkpoints of one longer run per objective (the learning rate there is mid-schedule); zero-shot MSE of the modality "
              "predictions in mu-law space, mean over domains.", "", "| Model | Step | Val CE | AP | FP | IP |", "| --- | --- | --- | --- | --- | --- |"]
-    for (objective, _), curve in budget_curves(zeroshot).items():
+    for (objective, _), curve in curves.items():
         for step, val, errs in curve:
             lines.append(f"| {objective} | {step} | {'—' if val is None else f'{val:.3f}'} | " + " | ".join(
                 f"{errs[t]:.4f}" if t in errs else "—" for t in ("AP", "FP", "IP")) + " |")
@@ -405,8 +404,7 @@ if __name__ == "__main__":
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
     os.makedirs(args.out, exist_ok=True)
-    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + \
-        ("\n" + budget_table(zeroshot) if budget_curves(zeroshot) else "")
+    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
     written = figures(rows, zeroshot, args.out, args.reps, args.seed)
