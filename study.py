@@ -90,18 +90,25 @@ class Args:
 
 
 BUDGETS = {
-    "demo": {"pretrain": ["--epochs", "2"], "downstream": ["--num-steps", "200", "--batch-size", "64", "--num-eval-envs", "1", "--seeds", "2"],
-             "zeroshot": ["--num-samples", "64"], "budget": (3000, 500)},
-    "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
-              "downstream": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024"], "zeroshot": ["--num-samples", "2048"],
-              "budget": (100000, 10000)},
+    "demo": {"pretrain": ["--epochs", "2"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
+             "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
+                 "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "10", "--num-eval-envs", "8", "--val-interval", "1000"],
+                 "bc probe": ["--num-steps", "5000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "250",
+                              "--val-samples", "512"],
+                 "bc trained": ["--num-steps", "400", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "50",
+                                "--val-samples", "512"],
+                 "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "8"],
+                 "td3bc trained": None}},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+    "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"], "zeroshot": ["--num-samples", "2048"],
+              "budget": (100000, 10000),
+              "downstream": {f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
+                             for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")}},
     "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
                            "--wandb-mode", "disabled"],
-              "downstream": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
-                             "--wandb-mode", "disabled"],
-              "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2)},
+              "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2),
+              "downstream": {f"{s} {p}": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
+                                          "--wandb-mode", "disabled"] for s in ("bc", "td3bc") for p in ("mlp", "probe", "trained")}},
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
-PAPER_STEPS = {"downstream_bc.py": ["--num-steps", "80000"], "downstream_td3bc.py": ["--num-steps", "140000"]}
 
 
 def script(name: str) -> str:
@@ -182,11 +189,12 @@ def plan(args: Args):
         jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")]  # the representation control: a probe on random weights
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
         for name, obj, dom, ft, baseline in jobs:
-            if name[len("downstream_"):-3] not in tasks or (baseline != "mlp" and (obj, dom) not in checkpoints):
+            task = name[len("downstream_"):-3]
+            budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if 'probe' in (ft, baseline) or baseline == 'random' else 'trained'}"]
+            if task not in tasks or budget is None or (baseline != "mlp" and (obj, dom) not in checkpoints):
                 continue
-            exp = f"study-{name[len('downstream_'):-3]}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
-            cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft, "--baseline", baseline,
-                   *b["downstream"], *(PAPER_STEPS[name] if args.scale == "paper" else [])]
+            exp = f"study-{task}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
+            cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft, "--baseline", baseline, *budget]
             if baseline != "mlp":
                 cmd += ["--checkpoint", checkpoints[(obj, dom)]]
             run = find_run(args.runs_dir, exp)

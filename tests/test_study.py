@@ -23,12 +23,12 @@ def test_dry_run_lists_and_skips(tmp_path):
     args = study.Args(runs_dir=str(runs), domains="hopper")
     steps = study.plan(args)
     names = [n for n, _, _, _ in steps]
-    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 15 downstream runs, the report, and the
-    # pre-training budget: one longer C-GPT and C-BERT run (3000 steps at demo scale), a zero-shot of each kept checkpoint
-    assert len(steps) == 7 + 7 + 15 + 1 + 2 * (1 + 6) and names[-1] == "report"
+    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
+    # TD3-BC), the report, and the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint
+    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) and names[-1] == "report"
     budget = {n: (c, needs) for n, c, _, needs in steps if "budget" in n}
-    assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "3000", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
-    assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 3001, 500)]
+    assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
+    assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)]
     assert all(needs == ["pretrain c-gpt budget"] for n, (_, needs) in budget.items() if n.startswith("zero-shot c-gpt"))
     assert all(s == "todo" for _, _, s, _ in steps[:-1])
     done = fake_pretrain(runs, "study-c-bert-multi", 10, 10)
@@ -43,12 +43,12 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: c-bert (all, full)"][1] == "done"
     assert str(done / "checkpoint.pt") in steps["downstream_bc hopper: c-bert (all, probe)"][0]
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
-    budget = fake_pretrain(runs, "study-budget-c-bert", 3000, 3000)
+    budget = fake_pretrain(runs, "study-budget-c-bert", 2500, 2500)
     assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
     assert {n: c for n, c, _, _ in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "44 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "40 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -140,3 +140,17 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     again = resubmission.function
     assert isinstance(again, study.StepJob) and again.name == job.name and again._proc is None
     assert pickle.loads(pickle.dumps(job)).name == job.name  # the running process does not travel with the job
+
+
+def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
+    def flag(cmd, name):
+        return cmd[cmd.index(name) + 1]
+
+    demo = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper"))}
+    mlp, probe, full = demo["downstream_bc hopper: mlp"], demo["downstream_bc hopper: c-bert (all, probe)"], demo["downstream_bc hopper: c-bert (all, full)"]
+    assert flag(mlp, "--seeds") == "10" and flag(probe, "--num-steps") == "5000" and flag(full, "--num-steps") == "400"
+    assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "5000"  # the random-feature probe trains like a probe
+    assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo  # not at demo scale
+    paper = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
+    assert flag(paper["downstream_td3bc hopper: c-bert (all, full)"], "--num-steps") == "140000"
+    assert flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000" and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
