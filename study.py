@@ -361,6 +361,23 @@ def launch_submitit(args: Args):
     return 1 if failed else 0
 
 
+def run_local(args: Args):
+    """The local launcher: one step after another, the plan made again before each, so steps that appear on
+    the way (those on a pre-training another process finished meanwhile) run too."""
+    t0, ran = time.time(), set()
+    while True:
+        steps = plan(args)  # made again before each step: checkpoint paths (and the steps on them) exist once their pre-training ran
+        todo = [(i, step) for i, step in enumerate(steps, 1) if step[2] != "done" and step[0] not in ran]
+        if not todo:
+            break
+        i, (name, cmd, state, _) = todo[0]
+        ran.add(name)
+        print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)
+        if subprocess.run(cmd).returncode != 0:
+            raise SystemExit(f"error: step {i} ({name}) failed; fix it and rerun `python study.py` to continue from there")
+    print(f"\nstudy complete in {(time.time() - t0) / 60:.1f} min; report in {args.report_dir}/")
+
+
 if __name__ == "__main__":
     import study  # submitit pickles study.StepJob by reference to this module, not to the __main__ copy of it
 
@@ -387,12 +404,4 @@ if __name__ == "__main__":
         sys.exit(0)
     if args.launcher == "submitit":
         sys.exit(study.launch_submitit(args))
-    t0 = time.time()
-    for i in range(len(steps)):
-        name, cmd, state, _ = plan(args)[i]  # re-planned: checkpoint paths exist once their pre-training ran
-        if state == "done":
-            continue
-        print(f"\n[{i + 1}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)
-        if subprocess.run(cmd).returncode != 0:
-            raise SystemExit(f"error: step {i + 1} ({name}) failed; fix it and rerun `python study.py` to continue from there")
-    print(f"\nstudy complete in {(time.time() - t0) / 60:.1f} min; report in {args.report_dir}/")
+    study.run_local(args)

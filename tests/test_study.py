@@ -154,3 +154,17 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     paper = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
     assert flag(paper["downstream_td3bc hopper: c-bert (all, full)"], "--num-steps") == "140000"
     assert flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000" and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
+
+
+def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_path):
+    ran = []
+
+    def plan(args):  # the zero-shot step appears once the pre-training is done, as it does when another process finished it
+        done = "pretrain" in ran
+        return [("pretrain", ["python", "pretrain"], "done" if done else "todo", []), *([("zero-shot", ["python", "zero-shot"], "todo", [])] if done else []),
+                ("report", ["python", "report"], "always", [])]
+
+    monkeypatch.setattr(study, "plan", plan)
+    monkeypatch.setattr(study.subprocess, "run", lambda cmd: ran.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
+    study.run_local(study.Args(runs_dir=str(tmp_path / "runs")))
+    assert ran == ["pretrain", "zero-shot", "report"]
