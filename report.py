@@ -346,7 +346,7 @@ def figures(rows, zeroshot, out, reps, seed):
         for label, by_step in sorted(curves.items()):
             steps = sorted(by_step)
             ax.plot(steps, [np.mean(by_step[k]) for k in steps], marker=".", label=label)
-        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_yscale("log"), ax.legend(fontsize=7)
+        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
         ax.set_title("Behaviour cloning: held-out error")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
         written.append("bc_held_out_curves.png")
