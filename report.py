@@ -131,8 +131,9 @@ def tables(rows, reps, seed):
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             mlp = score_matrix(select(sel, method="mlp"))
             n = len({r["variant"] for r in sel}) or {"sensor_failure": 11, "dynamics_change": 4}.get(kind, 1)
-            mod = best(select(sel, method="pretrained", tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
-            comp = best(select(sel, method="pretrained", tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
+            multi = select(sel, method="pretrained", multi_domain=True)  # the paper's Table 1: models pre-trained on all domains
+            mod = best(select(multi, tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
+            comp = best(select(multi, tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
             lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} |")
     lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
               "| Domain | Task | Multi-domain | Single-domain | RL policy from raw obs | No pre-training |", "| --- | --- | --- | --- | --- | --- |"]

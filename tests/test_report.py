@@ -70,6 +70,7 @@ def test_best_of_objectives_and_missing_table2(tmp_path):
     line = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure [11]"))
     high_matrix = report.score_matrix(report.select(rows, objective="smart", task="sensor_failure"))
     assert report.cell(report.estimate(high_matrix, "mean", 300, 0), ("smart", "full")) in line  # the best group, named
+    assert line.split("|")[-2].strip() == "—"  # the single-domain C-BERT is not Table 1's component level (multi-domain models only)
     t2 = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure |"))
     cells = [c.strip() for c in t2.split("|")[1:-1]]
     assert cells[2] == "—" and cells[3] != "—" and cells[4] == "—" and cells[5] == "—"  # only single-domain exists
