@@ -344,9 +344,9 @@ def figures(rows, zeroshot, out, reps, seed):
                 curves.setdefault(label, {}).setdefault(step, []).append(mse)
     if curves:
         fig, ax = plt.subplots(figsize=(6, 4))
-        for label, by_step in sorted(curves.items()):
+        for i, (label, by_step) in enumerate(sorted(curves.items())):
             steps = sorted(by_step)
-            ax.plot(steps, [np.mean(by_step[k]) for k in steps], marker=".", label=label)
+            ax.plot(steps, [np.mean(by_step[k]) for k in steps], marker=".", label=label, color=plt.cm.tab20(i % 20))  # more lines than tab10 has colours
         ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
         ax.set_title("Behaviour cloning: held-out error")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
