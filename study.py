@@ -190,7 +190,7 @@ def plan(args: Args):
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
-            budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if 'probe' in (ft, baseline) or baseline == 'random' else 'trained'}"]
+            budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
             if task not in tasks or budget is None or (baseline != "mlp" and (obj, dom) not in checkpoints):
                 continue
             exp = f"study-{task}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
@@ -366,11 +366,11 @@ def run_local(args: Args):
     the way (those on a pre-training another process finished meanwhile) run too."""
     t0, ran = time.time(), set()
     while True:
-        steps = plan(args)  # made again before each step: checkpoint paths (and the steps on them) exist once their pre-training ran
+        steps = plan(args)
         todo = [(i, step) for i, step in enumerate(steps, 1) if step[2] != "done" and step[0] not in ran]
         if not todo:
             break
-        i, (name, cmd, state, _) = todo[0]
+        i, (name, cmd, _, _) = todo[0]
         ran.add(name)
         print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)
         if subprocess.run(cmd).returncode != 0:
