@@ -1,6 +1,8 @@
 """Turn many runs into the paper's tables and figures: Table 1, Table 2, Figures 2a, 2b, 3a and 3b, with
 the references beside them (random-feature probe, zero action, dataset-mean action, dataset mean return),
-and behaviour cloning's held-out error beside its closed-loop score (a table and bc_held_out_curves.png).
+behaviour cloning's held-out error beside its closed-loop score (a table and bc_held_out_curves.png), the
+pre-training budget curve and the downstream budget curve (longer BC runs, named by `--bc-budget`: a table
+and bc_budget.png).
 
 Reads every `scores.json` (downstream_bc.py, downstream_td3bc.py) and `zeroshot.json` (zeroshot_eval.py)
 under `--runs`, groups them by what their configs say (never by run names), and writes markdown tables
@@ -38,6 +40,9 @@ class Args:
     """seed of the bootstrap"""
     exp_prefix: str = ""
     """only runs whose configured --exp-name starts with this (study.py: "study-"); empty: every run"""
+    bc_budget: str = "study-bc-budget-"
+    """runs whose --exp-name starts with this are downstream budget curves (study.py's bc-budget task): their held-out curves
+    go to bc_budget.png and its table, their scores to no other table or figure"""
 
 
 def load_runs(root: str, exp_prefix: str = ""):
@@ -55,6 +60,7 @@ def load_runs(root: str, exp_prefix: str = ""):
         curves = run.get("held_out_curves", {})
         def row(method, task, variant, seed, score, **policy):
             return dict(algorithm=run["algorithm"], domain=run["domain"], method=method, task=task, variant=variant, seed=seed, score=score, run=path,
+                        exp_name=run.get("args", {}).get("exp_name", ""),
                         **(dict(objective=None, tokenization=None, finetune=None, multi_domain=None, held_out_mse=None, curve=None) | policy))
         for s in run["scores"]:
             rows.append(row(method, s["task"], s["variant"], s["seed"], s["score"], objective=run.get("objective"), tokenization=run.get("tokenization"),
@@ -240,6 +246,38 @@ def budget_table(zeroshot):
     return "\n".join(lines) + "\n"
 
 
+def bc_budget_curves(budget_rows):
+    """{(domain, policy label): (curve [[step, training loss, held-out MSE]], standard-task score)} of the downstream budget runs
+    (one seed each; of two runs of one policy, the later by path counts)."""
+    out = {}
+    for domain in sorted({r["domain"] for r in budget_rows}):
+        for label, group in sorted(groups_of([r for r in select(budget_rows, domain=domain, task="standard") if r["curve"]]).items()):
+            last = [r for r in group if r["run"] == max(r["run"] for r in group)]
+            out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])))
+    return out
+
+
+def bc_budget_table(budget_rows, rows):
+    """Markdown of the downstream budget curves (`bc_budget_curves`), after a blank line, with the raw MLP's held-out error
+    (the study's BC runs, `rows`) as the reference; empty without budget runs."""
+    if not (curves := bc_budget_curves(budget_rows)):
+        return ""
+    lines = ["", "## Downstream budget: behaviour cloning's held-out error against BC steps", "",
+             "One longer BC run per fine-tuning mode (one seed). Flat: the held-out action MSE fell by less than 5% over the second "
+             "half of the run. Score: the standard task, closed loop, that seed's rollouts.", "",
+             "| Domain | Policy | Steps | Held-out MSE at 1/4 | at 1/2 | at the end | Fall over the second half | Flat | Score |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (domain, label), (curve, score) in curves.items():
+        steps, mse = [c[0] for c in curve], [c[2] for c in curve]
+        at = [mse[int(np.argmin(np.abs(np.array(steps) - f * steps[-1])))] for f in (0.25, 0.5)]
+        fall = (at[1] - mse[-1]) / at[1]
+        lines.append(f"| {domain} | {label} | {steps[-1]} | {at[0]:.4f} | {at[1]:.4f} | {mse[-1]:.4f} | {100 * fall:.1f}% | {'yes' if fall < 0.05 else 'no'} | {score:.3f} |")
+    for domain in sorted({d for d, _ in curves}):
+        if mlp := [r["held_out_mse"] for r in select(rows, domain=domain, algorithm="bc", task="standard", method="mlp") if r["held_out_mse"] is not None]:
+            lines.append(f"| {domain} | mlp (the study's BC runs, for reference) | — | — | — | {np.mean(mlp):.4f} | — | — | — |")
+    return "\n".join(lines) + "\n"
+
+
 def zeroshot_table(zeroshot):
     """Markdown of Figure 2b's numbers (`zeroshot_errors`)."""
     errs = zeroshot_errors(zeroshot)
@@ -251,9 +289,9 @@ def zeroshot_table(zeroshot):
     return "\n".join(lines) + "\n"
 
 
-def figures(rows, zeroshot, out, reps, seed):
-    """Figures 2a, 2b, 3a, 3b (the reference policies as black lines) and the held-out BC curves as PNG
-    files; methods without runs are left out of a figure."""
+def figures(rows, zeroshot, out, reps, seed, budget_rows=()):
+    """Figures 2a, 2b, 3a, 3b (the reference policies as black lines), the held-out BC curves and the
+    downstream budget curves (`budget_rows`) as PNG files; methods without runs are left out of a figure."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -351,6 +389,18 @@ def figures(rows, zeroshot, out, reps, seed):
         ax.set_title("Behaviour cloning: held-out error")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
         written.append("bc_held_out_curves.png")
+    # the downstream budget: held-out error of the longer BC runs against steps, the raw MLP's as a line
+    if curves := bc_budget_curves(budget_rows):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for i, ((domain, label), (curve, _)) in enumerate(curves.items()):
+            ax.plot([c[0] for c in curve], [c[2] for c in curve], marker=".", color=f"C{i}", label=f"{label} ({domain})" if len({d for d, _ in curves}) > 1 else label)
+        mlp = [r["held_out_mse"] for r in select(rows, algorithm="bc", task="standard", method="mlp") if r["held_out_mse"] is not None]
+        if mlp:
+            ax.axhline(np.mean(mlp), color="k", linestyle="--", lw=1, label="raw MLP at the end of its BC")
+        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
+        ax.set_title("Downstream budget: held-out error of longer BC runs")
+        fig.tight_layout(), fig.savefig(os.path.join(out, "bc_budget.png"), dpi=100), plt.close(fig)
+        written.append("bc_budget.png")
     return written
 
 
@@ -404,11 +454,14 @@ if __name__ == "__main__":
     rows, zeroshot = load_runs(args.runs, args.exp_prefix)
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
+    budget_rows = [r for r in rows if args.bc_budget and r["exp_name"].startswith(args.bc_budget)]
+    rows = [r for r in rows if not (args.bc_budget and r["exp_name"].startswith(args.bc_budget))]
     os.makedirs(args.out, exist_ok=True)
-    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
+    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
-    written = figures(rows, zeroshot, args.out, args.reps, args.seed)
+    written = figures(rows, zeroshot, args.out, args.reps, args.seed, budget_rows)
     print(md)
-    print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len(zeroshot)} zero-shot runs -> "
+    print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len({r['run'] for r in budget_rows})} downstream budget runs, "
+          f"{len(zeroshot)} zero-shot runs -> "
           f"{os.path.join(args.out, 'tables.md')}, {', '.join(written) or 'no figures'}")

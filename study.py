@@ -58,9 +58,10 @@ class Args:
     """where the report goes"""
     objectives: str = "all"
     """pre-training objectives to include (comma-separated: c-gpt, c-bert, c-mtm, c-smart, mtm, smart), or all"""
-    tasks: str = "pretrain,zeroshot,bc,td3bc,budget"
+    tasks: str = "pretrain,zeroshot,bc,td3bc,budget,bc-budget"
     """parts of the study to include (the report always runs last); budget: one longer C-GPT and C-BERT run each, its kept
-    checkpoints evaluated zero-shot (validation CE and FP / IP error against pre-training steps)"""
+    checkpoints evaluated zero-shot (validation CE and FP / IP error against pre-training steps); bc-budget: one longer BC run of
+    each fine-tuning mode of the multi-domain C-BERT and of no pre-training, one seed (where each one's held-out error flattens)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
     launcher: str = "local"
@@ -92,22 +93,30 @@ class Args:
 BUDGETS = {
     "demo": {"pretrain": ["--epochs", "2"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
              "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
-                 "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "10", "--num-eval-envs", "8", "--val-interval", "1000"],
+                 "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000"],
                  "bc probe": ["--num-steps", "5000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "250",
                               "--val-samples", "512"],
                  "bc trained": ["--num-steps", "400", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "50",
                                 "--val-samples", "512"],
                  "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "8"],
-                 "td3bc trained": None}},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+                 "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+             "bc-budget": {"probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "1", "--num-eval-envs", "8", "--no-sensor-failure",
+                                     "--no-dynamics-change", "--val-interval", "500", "--val-samples", "512"],
+                           "trained": ["--num-steps", "3000", "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "8", "--no-sensor-failure",
+                                       "--no-dynamics-change", "--val-interval", "100", "--val-samples", "512"]}},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"], "zeroshot": ["--num-samples", "2048"],
               "budget": (100000, 10000),
               "downstream": {f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
-                             for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")}},
+                             for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")},
+              "bc-budget": {p: ["--num-steps", "160000", "--batch-size", "1024", "--seeds", "1", "--num-eval-envs", "256", "--no-sensor-failure",
+                                "--no-dynamics-change", "--val-interval", "2000"] for p in ("probe", "trained")}},  # twice the paper's BC steps
     "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
                            "--wandb-mode", "disabled"],
               "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2),
               "downstream": {f"{s} {p}": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
-                                          "--wandb-mode", "disabled"] for s in ("bc", "td3bc") for p in ("mlp", "probe", "trained")}},
+                                          "--wandb-mode", "disabled"] for s in ("bc", "td3bc") for p in ("mlp", "probe", "trained")},
+              "bc-budget": {p: ["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
+                                "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"] for p in ("probe", "trained")}},
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
 
 
@@ -201,6 +210,14 @@ def plan(args: Args):
             steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", cmd,
                           "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo",
                           [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
+    for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # longer BC, one seed: where held-out error flattens
+        for ft, baseline in (("probe", "none"), ("last-layer", "none"), ("full", "none"), ("full", "scratch")):
+            exp = f"study-bc-budget-{'c-bert-' + ft if baseline == 'none' else baseline}"
+            cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft,
+                   "--baseline", baseline, *b["bc-budget"]["probe" if ft == "probe" else "trained"], "--checkpoint", checkpoints[("c-bert", "all")]]
+            run = find_run(args.runs_dir, exp)
+            steps.append((f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", cmd,
+                          "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo", ["pretrain c-bert on all"]))
     steps.append(("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
                   [name for name, _, _, _ in steps]))
     return steps
@@ -390,8 +407,8 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc", "budget")]:
-        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc, budget")
+    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc", "budget", "bc-budget")]:
+        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc, budget, bc-budget")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
         raise SystemExit(f"error: --slurm-extra takes KEY=VALUE, got {bad[0]!r}")
     steps = plan(args)

@@ -203,3 +203,32 @@ def test_pretraining_budget_curve_from_kept_checkpoints(tmp_path):
     assert "| c-gpt | 200 | 4.500 | — | 0.1050 | — |" in report.budget_table(zeroshot)
     assert set(report.zeroshot_errors(zeroshot)) == {"c-bert"}  # kept checkpoints stay out of Figure 2b
     assert "pretraining_budget.png" in report.figures([], zeroshot, str(tmp_path), 50, 0)
+
+
+def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
+    rng = np.random.default_rng(6)
+    runs = tmp_path / "runs"
+    regular = sensor_scores(rng)
+    curve = [[k, 0.5, 0.4 / (1 + k / 100)] for k in range(50, 1001, 50)]  # still falling
+    flat = [[k, 0.5, 0.2 + 0.01 / k] for k in range(50, 1001, 50)]  # flat over its second half
+    write_run(runs, "a", "bc", "hopper", scores=regular, exp_name="study-bc-c-bert-all-full")
+    write_run(runs, "b", "bc", "hopper", baseline="mlp", scores=sensor_scores(rng), exp_name="study-bc-mlp")
+    mlp = json.load(open(runs / "b" / "scores.json"))
+    json.dump(mlp | {"scores": [r | {"held_out_mse": 0.08} for r in mlp["scores"]]}, open(runs / "b" / "scores.json", "w"))
+    write_run(runs, "long", "bc", "hopper", scores={("standard", "standard", 1): 5.0}, exp_name="study-bc-budget-c-bert-full",
+              extra={"held_out_curves": {"1": curve}})
+    write_run(runs, "probe", "bc", "hopper", finetune="probe", scores={("standard", "standard", 1): 0.25}, exp_name="study-bc-budget-c-bert-probe",
+              extra={"held_out_curves": {"1": flat}})
+    proc = run_script("report.py", "--runs", str(runs), "--out", str(tmp_path / "out"), "--reps", "200", "--exp-prefix", "study-", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    md = (tmp_path / "out" / "tables.md").read_text()
+    il = next(line for line in section(md, "Table 1") if line.startswith("| hopper | IL"))
+    rows, _ = report.load_runs(str(runs))
+    alone = report.estimate(report.score_matrix(report.select(rows, method="pretrained", task="standard", exp_name="study-bc-c-bert-all-full")), "mean", 200, 0)
+    assert report.cell(alone, ("c-bert", "full")) in il and "5.000" not in md.split("## Downstream budget")[0]  # the budget run's 5.0 is in no other table
+    budget = {c[1]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Downstream budget") if line.startswith("| hopper"))}
+    fall = (0.4 / 6 - 0.4 / 11) / (0.4 / 6)  # from step 500 to 1000
+    assert budget["c-bert full"][2:] == ["1000", f"{0.4 / 3.5:.4f}", f"{0.4 / 6:.4f}", f"{0.4 / 11:.4f}", f"{100 * fall:.1f}%", "no", "5.000"]
+    assert budget["c-bert probe"][7:] == ["yes", "0.250"]
+    assert budget["mlp (the study's BC runs, for reference)"][5] == "0.0800"
+    assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"

@@ -24,8 +24,9 @@ def test_dry_run_lists_and_skips(tmp_path):
     steps = study.plan(args)
     names = [n for n, _, _, _ in steps]
     # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
-    # TD3-BC), the report, and the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint
-    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) and names[-1] == "report"
+    # TD3-BC), the report, the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint,
+    # and the downstream budget: one longer BC run of each C-BERT fine-tuning mode and of no pre-training
+    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 4 and names[-1] == "report"
     budget = {n: (c, needs) for n, c, _, needs in steps if "budget" in n}
     assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
     assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)]
@@ -48,7 +49,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert {n: c for n, c, _, _ in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "40 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "44 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -148,12 +149,18 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
 
     demo = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper"))}
     mlp, probe, full = demo["downstream_bc hopper: mlp"], demo["downstream_bc hopper: c-bert (all, probe)"], demo["downstream_bc hopper: c-bert (all, full)"]
-    assert flag(mlp, "--seeds") == "10" and flag(probe, "--num-steps") == "5000" and flag(full, "--num-steps") == "400"
+    assert flag(mlp, "--seeds") == "20" and flag(probe, "--num-steps") == "5000" and flag(full, "--num-steps") == "400"
     assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "5000"  # the random-feature probe trains like a probe
     assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo  # not at demo scale
     paper = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
     assert flag(paper["downstream_td3bc hopper: c-bert (all, full)"], "--num-steps") == "140000"
     assert flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000" and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
+    # the downstream budget: one seed, longer than the study's own BC runs, the standard task only
+    long_full, long_probe = demo["downstream_bc hopper budget: c-bert (all, full)"], demo["downstream_bc hopper budget: c-bert (all, probe)"]
+    assert flag(long_full, "--num-steps") == "3000" and flag(long_probe, "--num-steps") == "20000" and flag(long_full, "--seeds") == "1"
+    assert "--no-sensor-failure" in long_full and flag(demo["downstream_bc hopper budget: scratch"], "--baseline") == "scratch"
+    assert flag(paper["downstream_bc hopper budget: c-bert (all, last-layer)"], "--num-steps") == "160000"
+    assert not [n for n in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc")) if "budget" in n[0]]
 
 
 def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_path):
