@@ -263,15 +263,17 @@ def bc_budget_table(budget_rows, rows):
     if not (curves := bc_budget_curves(budget_rows)):
         return ""
     lines = ["", "## Downstream budget: behaviour cloning's held-out error against BC steps", "",
-             "One longer BC run per fine-tuning mode (one seed). Flat: the held-out action MSE fell by less than 5% over the second "
-             "half of the run. Score: the standard task, closed loop, that seed's rollouts.", "",
-             "| Domain | Policy | Steps | Held-out MSE at 1/4 | at 1/2 | at the end | Fall over the second half | Flat | Score |",
+             "One longer BC run per fine-tuning mode (one seed): the held-out action MSE, mean of the evaluations in each quarter of the run. "
+             "Flat: the last quarter's mean is less than 5% below the third's. Score: the standard task, closed loop, that seed's rollouts.", "",
+             "| Domain | Policy | Steps | Held-out MSE, 2nd quarter | 3rd quarter | 4th quarter | Fall, 3rd to 4th | Flat | Score |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for (domain, label), (curve, score) in curves.items():
-        steps, mse = [c[0] for c in curve], [c[2] for c in curve]
-        at = [mse[int(np.argmin(np.abs(np.array(steps) - f * steps[-1])))] for f in (0.25, 0.5)]
-        fall = (at[1] - mse[-1]) / at[1]
-        lines.append(f"| {domain} | {label} | {steps[-1]} | {at[0]:.4f} | {at[1]:.4f} | {mse[-1]:.4f} | {100 * fall:.1f}% | {'yes' if fall < 0.05 else 'no'} | {score:.3f} |")
+        n = curve[-1][0]
+        q = [[m for step, _, m in curve if k * n / 4 < step <= (k + 1) * n / 4] for k in (1, 2, 3)]
+        q = [float(np.mean(x)) if x else None for x in q]
+        fall = None if None in q[1:] else (q[1] - q[2]) / q[1]
+        lines.append(f"| {domain} | {label} | {n} | " + " | ".join("—" if x is None else f"{x:.4f}" for x in q)
+                     + f" | {'—' if fall is None else f'{100 * fall:.1f}%'} | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'} | {score:.3f} |")
     for domain in sorted({d for d, _ in curves}):
         if mlp := [r["held_out_mse"] for r in select(rows, domain=domain, algorithm="bc", task="standard", method="mlp") if r["held_out_mse"] is not None]:
             lines.append(f"| {domain} | mlp (the study's BC runs, for reference) | — | — | — | {np.mean(mlp):.4f} | — | — | — |")

@@ -227,8 +227,9 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     alone = report.estimate(report.score_matrix(report.select(rows, method="pretrained", task="standard", exp_name="study-bc-c-bert-all-full")), "mean", 200, 0)
     assert report.cell(alone, ("c-bert", "full")) in il and "5.000" not in md.split("## Downstream budget")[0]  # the budget run's 5.0 is in no other table
     budget = {c[1]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Downstream budget") if line.startswith("| hopper"))}
-    fall = (0.4 / 6 - 0.4 / 11) / (0.4 / 6)  # from step 500 to 1000
-    assert budget["c-bert full"][2:] == ["1000", f"{0.4 / 3.5:.4f}", f"{0.4 / 6:.4f}", f"{0.4 / 11:.4f}", f"{100 * fall:.1f}%", "no", "5.000"]
+    quarters = [np.mean([0.4 / (1 + k / 100) for k in range(50, 1001, 50) if q * 250 < k <= (q + 1) * 250]) for q in (1, 2, 3)]
+    fall = (quarters[1] - quarters[2]) / quarters[1]  # the third quarter's mean against the last's
+    assert budget["c-bert full"][2:] == ["1000", *(f"{x:.4f}" for x in quarters), f"{100 * fall:.1f}%", "no", "5.000"]
     assert budget["c-bert probe"][7:] == ["yes", "0.250"]
     assert budget["mlp (the study's BC runs, for reference)"][5] == "0.0800"
     assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"
