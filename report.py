@@ -257,26 +257,38 @@ def bc_budget_curves(budget_rows):
     return out
 
 
+def last_doubling(curve):
+    """(held-out MSE around the middle of a run, at its end, their relative fall) of a curve [[step, training loss, held-out MSE]]:
+    the means of the evaluations in (0.4, 0.5] and (0.9, 1] of its steps, the last doubling of the steps; Nones where one is empty."""
+    n = curve[-1][0]
+    mid, end = ([m for step, _, m in curve if lo * n < step <= hi * n] for lo, hi in ((0.4, 0.5), (0.9, 1.0)))
+    if not mid or not end:
+        return None, None, None
+    return float(np.mean(mid)), float(np.mean(end)), float((np.mean(mid) - np.mean(end)) / np.mean(mid))
+
+
 def bc_budget_table(budget_rows, rows):
-    """Markdown of the downstream budget curves (`bc_budget_curves`), after a blank line, with the raw MLP's held-out error
-    (the study's BC runs, `rows`) as the reference; empty without budget runs."""
+    """Markdown of the downstream budget curves (`bc_budget_curves`), after a blank line, with the raw MLP's curves (the study's
+    BC runs, `rows`, mean over seeds) as the reference; empty without budget runs."""
     if not (curves := bc_budget_curves(budget_rows)):
         return ""
     lines = ["", "## Downstream budget: behaviour cloning's held-out error against BC steps", "",
-             "One longer BC run per fine-tuning mode (one seed): the held-out action MSE, mean of the evaluations in each quarter of the run. "
-             "Flat: the last quarter's mean is less than 5% below the third's. Score: the standard task, closed loop, that seed's rollouts.", "",
-             "| Domain | Policy | Steps | Held-out MSE, 2nd quarter | 3rd quarter | 4th quarter | Fall, 3rd to 4th | Flat | Score |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "One longer BC run per fine-tuning mode (one seed). Held-out action MSE, the mean of the evaluations in 0.4-0.5 of the run's "
+             "steps and in its last tenth: its fall over the last doubling of the steps. Flat: less than 5%. Score: the standard task, closed "
+             "loop, that seed's rollouts.", "",
+             "| Domain | Policy | Steps | Held-out MSE, middle | end | Fall over the last doubling | Flat | Score |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+    def cells(mid, end, fall):
+        return (" | ".join("—" if x is None else f"{x:.4f}" for x in (mid, end)) + f" | {'—' if fall is None else f'{100 * fall:.1f}%'}"
+                + f" | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'}")
     for (domain, label), (curve, score) in curves.items():
-        n = curve[-1][0]
-        q = [[m for step, _, m in curve if k * n / 4 < step <= (k + 1) * n / 4] for k in (1, 2, 3)]
-        q = [float(np.mean(x)) if x else None for x in q]
-        fall = None if None in q[1:] else (q[1] - q[2]) / q[1]
-        lines.append(f"| {domain} | {label} | {n} | " + " | ".join("—" if x is None else f"{x:.4f}" for x in q)
-                     + f" | {'—' if fall is None else f'{100 * fall:.1f}%'} | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'} | {score:.3f} |")
+        lines.append(f"| {domain} | {label} | {curve[-1][0]} | {cells(*last_doubling(curve))} | {score:.3f} |")
     for domain in sorted({d for d, _ in curves}):
-        if mlp := [r["held_out_mse"] for r in select(rows, domain=domain, algorithm="bc", task="standard", method="mlp") if r["held_out_mse"] is not None]:
-            lines.append(f"| {domain} | mlp (the study's BC runs, for reference) | — | — | — | {np.mean(mlp):.4f} | — | — | — |")
+        mlp = {(r["run"], r["seed"]): r["curve"] for r in select(rows, domain=domain, algorithm="bc", task="standard", method="mlp") if r["curve"]}
+        if found := [x for x in map(last_doubling, mlp.values()) if x[0] is not None]:
+            mid, end = np.mean([x[0] for x in found]), np.mean([x[1] for x in found])
+            lines.append(f"| {domain} | mlp (the study's BC runs, mean of {len(found)} seeds) | {next(iter(mlp.values()))[-1][0]} | "
+                         f"{cells(mid, end, (mid - end) / mid)} | — |")
     return "\n".join(lines) + "\n"
 
 

@@ -214,7 +214,8 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     write_run(runs, "a", "bc", "hopper", scores=regular, exp_name="study-bc-c-bert-all-full")
     write_run(runs, "b", "bc", "hopper", baseline="mlp", scores=sensor_scores(rng), exp_name="study-bc-mlp")
     mlp = json.load(open(runs / "b" / "scores.json"))
-    json.dump(mlp | {"scores": [r | {"held_out_mse": 0.08} for r in mlp["scores"]]}, open(runs / "b" / "scores.json", "w"))
+    json.dump(mlp | {"scores": [r | {"held_out_mse": 0.08} for r in mlp["scores"]], "held_out_curves": {str(k): [[10, 0.1, 0.08], [20, 0.1, 0.08]] for k in (1, 2, 3)}},
+              open(runs / "b" / "scores.json", "w"))
     write_run(runs, "long", "bc", "hopper", scores={("standard", "standard", 1): 5.0}, exp_name="study-bc-budget-c-bert-full",
               extra={"held_out_curves": {"1": curve}})
     write_run(runs, "probe", "bc", "hopper", finetune="probe", scores={("standard", "standard", 1): 0.25}, exp_name="study-bc-budget-c-bert-probe",
@@ -227,9 +228,8 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     alone = report.estimate(report.score_matrix(report.select(rows, method="pretrained", task="standard", exp_name="study-bc-c-bert-all-full")), "mean", 200, 0)
     assert report.cell(alone, ("c-bert", "full")) in il and "5.000" not in md.split("## Downstream budget")[0]  # the budget run's 5.0 is in no other table
     budget = {c[1]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Downstream budget") if line.startswith("| hopper"))}
-    quarters = [np.mean([0.4 / (1 + k / 100) for k in range(50, 1001, 50) if q * 250 < k <= (q + 1) * 250]) for q in (1, 2, 3)]
-    fall = (quarters[1] - quarters[2]) / quarters[1]  # the third quarter's mean against the last's
-    assert budget["c-bert full"][2:] == ["1000", *(f"{x:.4f}" for x in quarters), f"{100 * fall:.1f}%", "no", "5.000"]
-    assert budget["c-bert probe"][7:] == ["yes", "0.250"]
-    assert budget["mlp (the study's BC runs, for reference)"][5] == "0.0800"
+    mid, end = np.mean([0.4 / (1 + k / 100) for k in (450, 500)]), np.mean([0.4 / (1 + k / 100) for k in (950, 1000)])
+    assert budget["c-bert full"][2:] == ["1000", f"{mid:.4f}", f"{end:.4f}", f"{100 * (mid - end) / mid:.1f}%", "no", "5.000"]  # the last doubling
+    assert budget["c-bert probe"][6:] == ["yes", "0.250"]
+    assert budget["mlp (the study's BC runs, mean of 3 seeds)"][3:7] == ["0.0800", "0.0800", "0.0%", "yes"]
     assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"
