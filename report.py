@@ -252,7 +252,8 @@ def bc_budget_curves(budget_rows):
     out = {}
     for domain in sorted({r["domain"] for r in budget_rows}):
         for label, group in sorted(groups_of([r for r in select(budget_rows, domain=domain, task="standard") if r["curve"]]).items()):
-            last = [r for r in group if r["run"] == max(r["run"] for r in group)]
+            latest = max(r["run"] for r in group)
+            last = [r for r in group if r["run"] == latest]
             out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])))
     return out
 
@@ -468,8 +469,8 @@ if __name__ == "__main__":
     rows, zeroshot = load_runs(args.runs, args.exp_prefix)
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
-    budget_rows = [r for r in rows if args.bc_budget and r["exp_name"].startswith(args.bc_budget)]
-    rows = [r for r in rows if not (args.bc_budget and r["exp_name"].startswith(args.bc_budget))]
+    is_budget = [bool(args.bc_budget) and r["exp_name"].startswith(args.bc_budget) for r in rows]
+    budget_rows, rows = [r for r, b in zip(rows, is_budget) if b], [r for r, b in zip(rows, is_budget) if not b]
     os.makedirs(args.out, exist_ok=True)
     md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
     with open(os.path.join(args.out, "tables.md"), "w") as f:

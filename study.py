@@ -140,6 +140,12 @@ def find_run(runs_dir: str, exp_name: str):
     return found[-1] if found else None
 
 
+def output_state(runs_dir: str, exp_name: str, output: str) -> str:
+    """'done' when the latest run of `exp_name` wrote `output` (scores.json, zeroshot.json), else 'todo'."""
+    run = find_run(runs_dir, exp_name)
+    return "done" if run and os.path.exists(os.path.join(run, output)) else "todo"
+
+
 def pretrain_state(run_dir):
     """'done', 'partial' (a checkpoint to resume) or 'todo'."""
     if run_dir is None or not os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
@@ -180,16 +186,14 @@ def plan(args: Args):
         steps.append((f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, []))
         for k in [*range(every, total, every), total]:
             zexp = f"study-budget-zeroshot-{obj}-{k}"
-            zrun = find_run(args.runs_dir, zexp)
             steps.append((f"zero-shot {obj} budget step {k}", [sys.executable, script("zeroshot_eval.py"), "--checkpoint",
                           os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>", "--exp-name", zexp, *b["zeroshot"]],
-                          "done" if zrun and os.path.exists(os.path.join(zrun, "zeroshot.json")) else "todo", [f"pretrain {obj} budget"]))
+                          output_state(args.runs_dir, zexp, "zeroshot.json"), [f"pretrain {obj} budget"]))
     for (obj, dom), ckpt in checkpoints.items():
         exp = f"study-zeroshot-{obj}-{dom}"
         if "zeroshot" in tasks:
             steps.append((f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, *b["zeroshot"]],
-                          "done" if find_run(args.runs_dir, exp) and os.path.exists(os.path.join(find_run(args.runs_dir, exp), "zeroshot.json")) else "todo",
-                          [f"pretrain {obj} on {dom}"]))
+                          output_state(args.runs_dir, exp, "zeroshot.json"), [f"pretrain {obj} on {dom}"]))
     for d in domains:
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
@@ -206,18 +210,15 @@ def plan(args: Args):
             cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft, "--baseline", baseline, *budget]
             if baseline != "mlp":
                 cmd += ["--checkpoint", checkpoints[(obj, dom)]]
-            run = find_run(args.runs_dir, exp)
             steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", cmd,
-                          "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo",
-                          [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
+                          output_state(args.runs_dir, exp, "scores.json"), [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
     for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # longer BC, one seed: where held-out error flattens
         for ft, baseline in (("probe", "none"), ("last-layer", "none"), ("full", "none"), ("full", "scratch")):
             exp = f"study-bc-budget-{'c-bert-' + ft if baseline == 'none' else baseline}"
             cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft,
                    "--baseline", baseline, *b["bc-budget"]["probe" if ft == "probe" else "trained"], "--checkpoint", checkpoints[("c-bert", "all")]]
-            run = find_run(args.runs_dir, exp)
             steps.append((f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", cmd,
-                          "done" if run and os.path.exists(os.path.join(run, "scores.json")) else "todo", ["pretrain c-bert on all"]))
+                          output_state(args.runs_dir, exp, "scores.json"), ["pretrain c-bert on all"]))
     steps.append(("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
                   [name for name, _, _, _ in steps]))
     return steps
