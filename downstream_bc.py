@@ -14,15 +14,18 @@ per seed, and the same settings for two reference policies: zero torques and the
 """
 
 import json
+import math
 import os
 import sys
 import time
+import uuid
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
 import tyro
+from tqdm import tqdm
 
 import common
 
@@ -48,7 +51,21 @@ class Args:
     batch_size: int = 256
     """windows per step (paper: 1024)"""
     learning_rate: float = 3e-4
-    """Adam step size (paper: 3e-4)"""
+    """peak step size of the transformer and the head (paper: 3e-4, Adam, constant)"""
+    head_lr: float | None = None
+    """peak step size of the policy head alone (None: --learning-rate)"""
+    lr_schedule: str = "constant"
+    """constant (the paper's) or cosine: linear warm-up over --warmup-fraction of the steps, then cosine decay to 10% of the peak"""
+    warmup_fraction: float = 0.05
+    """share of the steps spent warming up (cosine schedule only)"""
+    weight_decay: float = 0.0
+    """decoupled weight decay on weight matrices (AdamW); 0 is plain Adam, the paper's"""
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam's (beta1, beta2) (paper: PyTorch's defaults, 0.9 and 0.999)"""
+    grad_clip: float = 0.0
+    """clip of the gradient's global norm (0: none, the paper's)"""
+    dropout: float = 0.0
+    """dropout inside the transformer while it trains (embeddings, attention, MLP; pre-training used none)"""
     head_hidden: int = 512
     """hidden units of the policy head (paper: 512, GELU)"""
     mlp_hidden: int = 256
@@ -73,6 +90,10 @@ class Args:
     """held-out steps the error is measured on (a fixed sample of them)"""
     bootstrap_reps: int = 2000
     """bootstrap resamples of the printed IQM intervals"""
+    save_interval: int = 250
+    """steps between checkpoints of the seed in training (each finished seed is kept as well)"""
+    resume: str | None = None
+    """run folder of an interrupted run of this command: its finished seeds are kept and the seed in training goes on from its checkpoint"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
     wandb_mode: str = "offline"
@@ -90,13 +111,19 @@ def check_args(args: Args):
         raise SystemExit(f"error: unknown --finetune {args.finetune!r}; valid: probe, last-layer, full")
     if args.baseline != "mlp" and not args.checkpoint:
         raise SystemExit("error: --checkpoint is needed (or --baseline mlp)")
+    if args.lr_schedule not in ("constant", "cosine"):
+        raise SystemExit(f"error: unknown --lr-schedule {args.lr_schedule!r}; valid: constant, cosine")
+    if not 0.0 <= args.dropout < 1.0 or not 0.0 <= args.warmup_fraction < 1.0:
+        raise SystemExit("error: --dropout and --warmup-fraction must be in [0, 1)")
+    if args.resume and not os.path.exists(os.path.join(args.resume, "config.json")):
+        raise SystemExit(f"error: --resume {args.resume}: no config.json there (not a run folder of this script)")
     if args.domain not in common.DOMAINS:
         raise SystemExit(f"error: unknown domain {args.domain!r}; valid: {', '.join(common.DOMAINS)}")
     if not 0 <= args.num_sensors <= common.DOMAINS[args.domain].obs_dim:
         raise SystemExit(f"error: --num-sensors {args.num_sensors} is out of range for {args.domain} (0..{common.DOMAINS[args.domain].obs_dim})")
     if any(g <= 0 for g in args.gravities):
         raise SystemExit(f"error: gravity multipliers must be positive, got {args.gravities}")
-    for name in ("seeds", "num_steps", "batch_size", "num_eval_envs", "episode_length"):
+    for name in ("seeds", "num_steps", "batch_size", "num_eval_envs", "episode_length", "save_interval"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
 
@@ -111,6 +138,27 @@ def load_checkpoint(path: str, device: str = "cpu"):
     except Exception as e:
         raise SystemExit(f"error: {path} is not a usable PASTA checkpoint: {type(e).__name__}: {e}")
     return model.to(device).eval(), ckpt
+
+
+def lr_factor(step: int, args: Args) -> float:
+    """Multiplier of the peak step sizes at `step`: 1 (constant), or a linear warm-up, then cosine decay to 10%."""
+    if args.lr_schedule == "constant":
+        return 1.0
+    warmup = max(1, round(args.warmup_fraction * args.num_steps))
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, args.num_steps - warmup))))
+
+
+def param_groups(policy, args: Args):
+    """AdamW's groups: the head at --head-lr, the transformer at --learning-rate, weight decay on matrices only."""
+    groups = []
+    for part, lr in ((policy.head, args.head_lr or args.learning_rate), (policy.encoder, args.learning_rate)):
+        trainable = [p for p in part.parameters() if p.requires_grad] if part is not None else []
+        for matrices in (True, False):
+            if chosen := [p for p in trainable if (p.ndim >= 2) == matrices]:
+                groups.append({"params": chosen, "lr": lr, "weight_decay": args.weight_decay if matrices else 0.0})
+    return groups
 
 
 def evaluation_settings(args: Args):
@@ -160,7 +208,6 @@ def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, to
     """Returns (E,) of one episode per env, early termination respected. Each env keeps its own token
     history, windowed by `windows` exactly as in training (`windows` None: the policy reads raw obs)."""
     import jax
-    from tqdm import tqdm
 
     E = len(keep)
     state = env_reset(jax.random.split(jax.random.PRNGKey(seed), E))
@@ -216,8 +263,6 @@ class Policy(nn.Module):
 def dataset_representations(policy, windows, num_steps: int, device, batch_size: int = 1024):
     """(num_steps, D) T(s_t) of every dataset step t on the CPU, for a frozen transformer; `windows(ends)`
     cuts the training windows that end at the steps `ends`."""
-    from tqdm import tqdm
-
     ends = torch.arange(num_steps).split(batch_size)
     return torch.cat([policy.representation({k: v.to(device) for k, v in windows(e).items()}).float().cpu()
                       for e in tqdm(ends, desc="caching T(s) of the dataset", leave=False)])
@@ -280,17 +325,54 @@ if __name__ == "__main__":
         policy.train()
         return float(err.mean())
 
+    sampled = torch.zeros(len(obs), dtype=torch.bool)
+    sampled[val_steps] = True
+    val_episodes_first = torch.unique(episode_start[val_steps])  # (E,) first steps of the held-out episodes sampled
+    val_horizon = torch.stack([val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first])  # (E,) up to the last sampled step
+
+    @torch.no_grad()
+    def own_action_error(policy):  # the same held-out steps, each window's past actions the policy's own, as in a rollout
+        if args.baseline == "mlp":
+            return held_out_error(policy)  # the MLP reads no past actions
+        policy.eval()
+        E, H = len(val_episodes_first), int(val_horizon.max())
+        history = torch.full((E * H, spec.step_len), tokenizer.pad_token, dtype=torch.long, device=device)
+        first_row = (torch.arange(E * H, device=device) // H) * H
+        errors = []
+        for t in tqdm(range(H), desc="held-out error, own past actions", leave=False):
+            live = torch.nonzero(val_horizon > t).squeeze(1)
+            rows, at = (live * H + t).to(device), val_episodes_first[live] + t  # history rows, dataset steps
+            history[rows, : spec.obs_dim] = tokens[at, : spec.obs_dim].to(device)  # the dataset's states
+            a = policy(window=windows(history, first_row, rows))
+            history[rows, spec.obs_dim :] = tokenizer.encode(a, "actions")  # the policy's actions
+            chosen = sampled[at]
+            errors.append(((a[chosen.to(device)] - torch.from_numpy(act[at[chosen].numpy()]).to(device)) ** 2).mean(1).float().cpu())
+        policy.train()
+        return float(torch.cat(errors).mean())
+
     # probing freezes the transformer: compute T(s) once per dataset step when that is cheaper than per batch
     cache = (args.baseline == "random" or args.baseline == "none" and args.finetune == "probe") and len(obs) < args.num_steps * args.batch_size
     features = None
 
     run_name = f"{args.domain}__{args.exp_name}__{args.baseline if args.baseline != 'none' else ckpt['objective'] + '-' + args.finetune}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
+    run_dir, wandb_id = os.path.join("runs", run_name), uuid.uuid4().hex[:12]
+    if args.resume:  # the same run folder, its finished seeds and the checkpoint of the seed in training
+        run_dir = os.path.normpath(args.resume)
+        run_name = os.path.basename(run_dir)
+        with open(os.path.join(run_dir, "config.json")) as f:
+            config = json.load(f)
+        now = json.loads(json.dumps(asdict(args)))
+        if differ := [k for k in now if k not in ("resume", "wandb_mode") and config["args"].get(k) != now[k]]:
+            raise SystemExit(f"error: --resume {run_dir}: this command differs from that run's in {', '.join('--' + k.replace('_', '-') for k in differ)}")
+        wandb_id = config["wandb_id"]
     os.makedirs(run_dir, exist_ok=True)
+    if not args.resume:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump({"args": asdict(args), "run_name": run_name, "wandb_id": wandb_id, "command": " ".join(sys.argv)}, f, indent=2)
     import wandb
-    from tqdm import tqdm
 
-    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=asdict(args), dir=run_dir)
+    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=asdict(args), dir=run_dir,
+               id=wandb_id, resume="allow")
 
     # one batched environment for every evaluation setting: per-env gravity, per-env zeroed sensor
     settings = evaluation_settings(args)
@@ -298,9 +380,16 @@ if __name__ == "__main__":
     env_reset, env_step = make_eval_env(spec, meta.get("backend", "positional"), np.repeat([g for _, _, g, _ in settings], N), args.episode_length)
     keep = sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim).to(device)
 
-    scores, curves = [], {}  # curves[seed]: [step, training loss, held-out action MSE]
+    scores, curves, own = [], {}, {}  # curves[seed]: [step, training loss, held-out action MSE]; own[seed]: that MSE with the policy's own past actions
     for run in range(args.seeds):
         seed = args.seed + run
+        seed_path, training_path = os.path.join(run_dir, f"seed{seed}.json"), os.path.join(run_dir, f"training_seed{seed}.pt")
+        if os.path.exists(seed_path):  # finished before the run was interrupted
+            with open(seed_path) as f:
+                kept = json.load(f)
+            scores, curves[seed], own[seed] = scores + kept["scores"], kept["curve"], kept["held_out_mse_own_actions"]
+            print(f"seed {seed}: kept from {seed_path}")
+            continue
         curves[seed] = []
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
@@ -311,6 +400,12 @@ if __name__ == "__main__":
                 with torch.random.fork_rng():
                     torch.manual_seed(args.seed if args.baseline == "random" else seed)
                     encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
+        if encoder is not None and args.dropout > 0 and {"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune) != "probe":
+            for m in encoder.modules():
+                if isinstance(m, nn.Dropout):
+                    m.p = args.dropout
+                elif isinstance(m, common.SelfAttention):
+                    m.dropout = args.dropout
         policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
         if cache and features is None:  # the same frozen weights for every seed
             features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
@@ -323,30 +418,58 @@ if __name__ == "__main__":
             for p in trainable:
                 p.requires_grad_(True)
         # ---------------------------------------------------------------------- behaviour cloning
-        optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=args.learning_rate)
-        pbar = tqdm(range(args.num_steps), desc=f"BC seed {seed}")
+        optimizer = torch.optim.AdamW(param_groups(policy, args), betas=args.adam_betas)
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, args))
+        state = {"policy": policy, "optimizer": optimizer, "schedule": schedule}  # what a checkpoint of the seed in training holds
+        start = 0
+        if os.path.exists(training_path):  # interrupted in training: go on from its last checkpoint
+            saved = torch.load(training_path, map_location=device, weights_only=False)
+            for k, v in state.items():
+                v.load_state_dict(saved[k])
+            gen.set_state(saved["generator"])
+            torch.set_rng_state(saved["torch_rng"])
+            start, curves[seed] = saved["step"], saved["curve"]
+            print(f"seed {seed}: resumed at step {start} from {training_path}")
+        policy.train()
+        pbar = tqdm(range(start, args.num_steps), desc=f"BC seed {seed}", initial=start, total=args.num_steps)
         for step in pbar:
             ends = train_steps[torch.randint(len(train_steps), (args.batch_size,), generator=gen)]
             loss = ((policy(**inputs(ends)) - torch.from_numpy(act[ends.numpy()]).to(device)) ** 2).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if args.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_([p for p in policy.parameters() if p.requires_grad], args.grad_clip)
             optimizer.step()
+            schedule.step()
             if step % 50 == 0 or step == args.num_steps - 1:
                 pbar.set_postfix(loss=f"{loss.item():.4f}")
                 wandb.log({f"seed{seed}/bc_loss": loss.item()}, step=run * args.num_steps + step)
             if (step + 1) % args.val_interval == 0 or step == args.num_steps - 1:
                 curves[seed].append([step + 1, loss.item(), held_out_error(policy)])
                 wandb.log({f"seed{seed}/held_out_mse": curves[seed][-1][2]}, step=run * args.num_steps + step)
+            if (step + 1) % args.save_interval == 0 and step + 1 < args.num_steps:
+                torch.save({k: v.state_dict() for k, v in state.items()} | {"step": step + 1, "curve": curves[seed], "generator": gen.get_state(),
+                                                                           "torch_rng": torch.get_rng_state()}, training_path + ".tmp")
+                os.replace(training_path + ".tmp", training_path)  # atomic: an interruption leaves the previous checkpoint
 
+        own[seed] = own_action_error(policy)
+        wandb.log({f"seed{seed}/held_out_mse_own_actions": own[seed]}, step=run * args.num_steps + args.num_steps - 1)
         torch.save(policy.state_dict(), os.path.join(run_dir, f"policy_seed{seed}.pt"))
         policy.eval()
         returns = rollout(policy, env_reset, env_step, keep, seed, args.episode_length, spec, tokenizer,
                           None if args.baseline == "mlp" else windows, device).view(S, N).cpu().numpy()
+        seed_scores = []
         for (task, variant, _, _), r in zip(settings, returns):
             score = normalised_score(r, random_return, expert)
-            scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean()),
-                           "held_out_mse": curves[seed][-1][2]})
+            seed_scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean()),
+                                "held_out_mse": curves[seed][-1][2], "held_out_mse_own_actions": own[seed]})
             wandb.summary[f"{task}/{variant}/seed{seed}/score"] = float(score.mean())
+        scores += seed_scores
+        with open(seed_path + ".tmp", "w") as f:
+            json.dump({"scores": seed_scores, "curve": curves[seed], "held_out_mse_own_actions": own[seed]}, f)
+        os.replace(seed_path + ".tmp", seed_path)
+        if os.path.exists(training_path):
+            os.remove(training_path)
 
     # references in the same batched rollout: zero torques, and the dataset's mean action, held constant
     references = {}
@@ -376,11 +499,13 @@ if __name__ == "__main__":
     for task, r in table.items():
         print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
     print("references, standard task: " + ", ".join(f"{ref} {v['standard/standard']['score']:.3f}" for ref, v in references.items()))
-    print(f"held-out action MSE (open loop), mean over seeds: {np.mean([c[-1][2] for c in curves.values()]):.4f}")
+    print(f"held-out action MSE (open loop), mean over seeds: {np.mean([c[-1][2] for c in curves.values()]):.4f} with the dataset's past actions, "
+          f"{np.mean(list(own.values())):.4f} with the policy's own")
     out = {"args": asdict(args), "algorithm": "bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune,
            "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
            "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
-           "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "held_out_curves": curves, "iqm": table, "command": " ".join(sys.argv)}
+           "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "held_out_curves": curves,
+           "held_out_mse_own_actions": own, "iqm": table, "command": " ".join(sys.argv)}
     with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)
     os.replace(os.path.join(run_dir, "scores.json.tmp"), os.path.join(run_dir, "scores.json"))

@@ -91,7 +91,7 @@ class Args:
 
 
 BUDGETS = {
-    "demo": {"pretrain": ["--epochs", "2"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
+    "demo": {"pretrain": ["--epochs", "4"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
              "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
                  "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000"],
                  "bc probe": ["--num-steps", "5000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "250",

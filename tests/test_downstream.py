@@ -220,3 +220,47 @@ def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
     proc = run_script("downstream_bc.py", "--data-dir", str(synthetic_data), "--wandb-mode", "disabled", *argv, cwd=tmp_path)
     assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("script", ["downstream_bc.py", "downstream_td3bc.py"])
+def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthetic_data, tmp_path):
+    """Killed (SIGKILL) while its second seed trains, then rerun with --resume: the scores and curves of an uninterrupted run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+
+    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "300",
+            "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--no-sensor-failure", "--no-dynamics-change",
+            "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
+    env = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    whole, _ = run_downstream_dir(script, tmp_path / "whole", argv, env)
+    (tmp_path / "killed").mkdir()
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path / "killed", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **env))
+    deadline = time.time() + 300
+    while not list((tmp_path / "killed").glob("runs/*/training_seed2.pt")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    (run_dir,) = (tmp_path / "killed" / "runs").iterdir()
+    assert (run_dir / "seed1.json").exists() and (run_dir / "training_seed2.pt").exists() and not (run_dir / "scores.json").exists()
+    bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "301", cwd=tmp_path / "killed")
+    assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
+    resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed", env=env)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "seed 1: kept" in resumed.stdout and "seed 2: resumed at step" in resumed.stdout
+    out = json.load(open(run_dir / "scores.json"))
+    assert out["scores"] == whole["scores"] and out["held_out_curves"] == whole["held_out_curves"]
+    assert not list(run_dir.glob("training_seed*.pt"))  # a finished seed leaves its policy, not its training state
+
+
+def run_downstream_dir(script, folder, argv, env):
+    folder.mkdir()
+    proc = run_script(script, *argv, cwd=folder, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (folder / "runs").iterdir()
+    return json.load(open(run_dir / "scores.json")), run_dir
