@@ -24,6 +24,8 @@ import common
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
+    runs_dir: str = "runs"
+    """folder the run folder <runs_dir>/<run_name>/ is written in"""
     domains: str = "all"
     """one domain, a comma-separated list, or `all` (halfcheetah, hopper, walker2d, ant)"""
     seed: int = 1
@@ -162,7 +164,7 @@ if __name__ == "__main__":
     from tqdm import tqdm
 
     run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
+    run_dir = os.path.join(args.runs_dir, run_name)
     os.makedirs(run_dir, exist_ok=True)
     os.makedirs(args.output_dir, exist_ok=True)
     import wandb

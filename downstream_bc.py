@@ -96,6 +96,8 @@ class Args:
     """run folder of an interrupted run of this command: its finished seeds are kept and the seed in training goes on from its checkpoint"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
+    runs_dir: str = "runs"
+    """folder the run folder <runs_dir>/<run_name>/ is written in"""
     wandb_mode: str = "offline"
     """wandb mode: online, offline or disabled"""
     wandb_project: str = "pasta"
@@ -355,7 +357,7 @@ if __name__ == "__main__":
     features = None
 
     run_name = f"{args.domain}__{args.exp_name}__{args.baseline if args.baseline != 'none' else ckpt['objective'] + '-' + args.finetune}__{args.seed}__{int(time.time())}"
-    run_dir, wandb_id = os.path.join("runs", run_name), uuid.uuid4().hex[:12]
+    run_dir, wandb_id = os.path.join(args.runs_dir, run_name), uuid.uuid4().hex[:12]
     if args.resume:  # the same run folder, its finished seeds and the checkpoint of the seed in training
         run_dir = os.path.normpath(args.resume)
         run_name = os.path.basename(run_dir)

@@ -29,6 +29,8 @@ OBJECTIVE, TOKENIZATION = "c-gpt", "component"
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
+    runs_dir: str = "runs"
+    """folder the run folder <runs_dir>/<run_name>/ is written in"""
     seed: int = 1
     """seed of the model, the batches and the masks"""
     domains: str = "all"
@@ -211,7 +213,7 @@ if __name__ == "__main__":
         run_name = os.path.basename(run_dir)
     else:
         run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = os.path.join("runs", run_name)
+        run_dir = os.path.join(args.runs_dir, run_name)
     raw_model = model
     if args.compile:
         model = torch.compile(model)

@@ -52,16 +52,17 @@ class Args:
     """domains of the downstream tasks and single-domain pre-training (paper: all four)"""
     data_dir: str = "data/demo"
     """datasets for every step"""
-    runs_dir: str = "runs"
-    """where the scripts write their runs (each script writes runs/ in the working directory)"""
+    runs_dir: str = "study_runs"
+    """where every step writes its run folder (each script's --runs-dir); the demo study's small outputs are kept in the repository"""
     report_dir: str = "report"
     """where the report goes"""
     objectives: str = "all"
     """pre-training objectives to include (comma-separated: c-gpt, c-bert, c-mtm, c-smart, mtm, smart), or all"""
-    tasks: str = "pretrain,zeroshot,bc,td3bc,budget,bc-budget"
+    tasks: str = "pretrain,zeroshot,bc,td3bc,budget,bc-budget,recipe"
     """parts of the study to include (the report always runs last); budget: one longer C-GPT and C-BERT run each, its kept
     checkpoints evaluated zero-shot (validation CE and FP / IP error against pre-training steps); bc-budget: one longer BC run of
-    each fine-tuning mode of the multi-domain C-BERT and of no pre-training, one seed (where each one's held-out error flattens)"""
+    each fine-tuning mode of the multi-domain C-BERT and of no pre-training, one seed (where each one's held-out error flattens); recipe: BC
+    of the fully fine-tuned multi-domain C-BERT under each fine-tuning recipe at equal steps (the choice of the study's recipe)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
     launcher: str = "local"
@@ -90,6 +91,14 @@ class Args:
     """resources of the report job"""
 
 
+STANDARD_RECIPE = ["--lr-schedule", "cosine", "--warmup-fraction", "0.05", "--grad-clip", "1.0", "--weight-decay", "0.01", "--adam-betas", "0.9", "0.95"]
+RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's constant Adam, then a warm-up + cosine schedule, alone and with more
+    "constant": [],
+    "cosine": STANDARD_RECIPE,
+    "cosine-head-lr": STANDARD_RECIPE + ["--head-lr", "1e-3"],
+    "cosine-dropout": STANDARD_RECIPE + ["--dropout", "0.1"],
+}
+
 BUDGETS = {
     "demo": {"pretrain": ["--epochs", "4"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
              "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
@@ -103,20 +112,25 @@ BUDGETS = {
              "bc-budget": {"probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "1", "--num-eval-envs", "8", "--no-sensor-failure",
                                      "--no-dynamics-change", "--val-interval", "500", "--val-samples", "512"],
                            "trained": ["--num-steps", "3000", "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "8", "--no-sensor-failure",
-                                       "--no-dynamics-change", "--val-interval", "100", "--val-samples", "512"]}},
+                                       "--no-dynamics-change", "--val-interval", "100", "--val-samples", "512"]},
+             "recipe": (["--num-steps", "1500", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "8", "--no-sensor-failure", "--no-dynamics-change",
+                         "--val-interval", "100", "--val-samples", "512"], RECIPES)},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"], "zeroshot": ["--num-samples", "2048"],
               "budget": (100000, 10000),
               "downstream": {f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
                              for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")},
               "bc-budget": {p: ["--num-steps", "160000", "--batch-size", "1024", "--seeds", "1", "--num-eval-envs", "256", "--no-sensor-failure",
-                                "--no-dynamics-change", "--val-interval", "2000"] for p in ("probe", "trained")}},  # twice the paper's BC steps
+                                "--no-dynamics-change", "--val-interval", "2000"] for p in ("probe", "trained")},  # twice the paper's BC steps
+              "recipe": None},  # None: not run (the paper's BC recipe is given)
     "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
                            "--wandb-mode", "disabled"],
               "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2),
               "downstream": {f"{s} {p}": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
                                           "--wandb-mode", "disabled"] for s in ("bc", "td3bc") for p in ("mlp", "probe", "trained")},
               "bc-budget": {p: ["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
-                                "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"] for p in ("probe", "trained")}},
+                                "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"] for p in ("probe", "trained")},
+              "recipe": (["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
+                          "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"], {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")})},
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
 
 
@@ -146,6 +160,14 @@ def output_state(runs_dir: str, exp_name: str, output: str) -> str:
     return "done" if run and os.path.exists(os.path.join(run, output)) else "todo"
 
 
+def downstream_step(runs_dir: str, exp_name: str, cmd: list):
+    """(command, state) of a BC / TD3-BC step: 'partial' (resumed with --resume) when its latest run started and did not finish."""
+    run = find_run(runs_dir, exp_name)
+    if run and not os.path.exists(os.path.join(run, "scores.json")) and os.path.exists(os.path.join(run, "config.json")):
+        return cmd + ["--resume", run], "partial"
+    return cmd, output_state(runs_dir, exp_name, "scores.json")
+
+
 def pretrain_state(run_dir):
     """'done', 'partial' (a checkpoint to resume) or 'todo'."""
     if run_dir is None or not os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
@@ -168,7 +190,7 @@ def plan(args: Args):
     for obj, dom, exp in pretrains:
         run = find_run(args.runs_dir, exp)
         state = pretrain_state(run)
-        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, *b["pretrain"]]
+        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["pretrain"]]
         if dom != "all" and os.path.exists(os.path.join(args.data_dir, f"{dom}.npz")):
             cmd[cmd.index("--epochs") + 1] = str(matched_epochs(args.data_dir, dom, float(cmd[cmd.index("--epochs") + 1])))
         if state == "partial":
@@ -181,18 +203,19 @@ def plan(args: Args):
         exp = f"study-budget-{obj}"
         run = find_run(args.runs_dir, exp)
         state = pretrain_state(run)
-        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, *b["pretrain"],
+        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["pretrain"],
                "--steps", str(total), "--save-interval", str(every), "--keep-checkpoints", "--eval-interval", str(math.gcd(100, every))]  # val CE at each kept step
         steps.append((f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, []))
         for k in [*range(every, total, every), total]:
             zexp = f"study-budget-zeroshot-{obj}-{k}"
             steps.append((f"zero-shot {obj} budget step {k}", [sys.executable, script("zeroshot_eval.py"), "--checkpoint",
-                          os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>", "--exp-name", zexp, *b["zeroshot"]],
+                          os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>", "--exp-name", zexp, "--runs-dir", args.runs_dir,
+                          *b["zeroshot"]],
                           output_state(args.runs_dir, zexp, "zeroshot.json"), [f"pretrain {obj} budget"]))
     for (obj, dom), ckpt in checkpoints.items():
         exp = f"study-zeroshot-{obj}-{dom}"
         if "zeroshot" in tasks:
-            steps.append((f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, *b["zeroshot"]],
+            steps.append((f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["zeroshot"]],
                           output_state(args.runs_dir, exp, "zeroshot.json"), [f"pretrain {obj} on {dom}"]))
     for d in domains:
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
@@ -207,18 +230,26 @@ def plan(args: Args):
             if task not in tasks or budget is None or (baseline != "mlp" and (obj, dom) not in checkpoints):
                 continue
             exp = f"study-{task}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
-            cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft, "--baseline", baseline, *budget]
+            cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, "--finetune", ft,
+                   "--baseline", baseline, *budget]
             if baseline != "mlp":
                 cmd += ["--checkpoint", checkpoints[(obj, dom)]]
-            steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", cmd,
-                          output_state(args.runs_dir, exp, "scores.json"), [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
+            steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", *downstream_step(args.runs_dir, exp, cmd),
+                          [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
     for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # longer BC, one seed: where held-out error flattens
         for ft, baseline in (("probe", "none"), ("last-layer", "none"), ("full", "none"), ("full", "scratch")):
             exp = f"study-bc-budget-{'c-bert-' + ft if baseline == 'none' else baseline}"
-            cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--finetune", ft,
-                   "--baseline", baseline, *b["bc-budget"]["probe" if ft == "probe" else "trained"], "--checkpoint", checkpoints[("c-bert", "all")]]
-            steps.append((f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", cmd,
-                          output_state(args.runs_dir, exp, "scores.json"), ["pretrain c-bert on all"]))
+            cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
+                   "--finetune", ft, "--baseline", baseline, *b["bc-budget"]["probe" if ft == "probe" else "trained"], "--checkpoint", checkpoints[("c-bert", "all")]]
+            steps.append((f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", *downstream_step(args.runs_dir, exp, cmd),
+                          ["pretrain c-bert on all"]))
+    for d in domains if ("c-bert", "all") in checkpoints and "recipe" in tasks and b["recipe"] else []:  # the fine-tuning recipes at equal steps
+        flags, recipes = b["recipe"]
+        for recipe, extra in recipes.items():
+            exp = f"study-recipe-{recipe}"
+            cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
+                   "--finetune", "full", *flags, *extra, "--checkpoint", checkpoints[("c-bert", "all")]]
+            steps.append((f"downstream_bc {d} recipe: {recipe}", *downstream_step(args.runs_dir, exp, cmd), ["pretrain c-bert on all"]))
     steps.append(("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
                   [name for name, _, _, _ in steps]))
     return steps
@@ -408,8 +439,8 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc", "budget", "bc-budget")]:
-        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc, budget, bc-budget")
+    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc", "budget", "bc-budget", "recipe")]:
+        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc, budget, bc-budget, recipe")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
         raise SystemExit(f"error: --slurm-extra takes KEY=VALUE, got {bad[0]!r}")
     steps = plan(args)

@@ -49,6 +49,8 @@ class Args:
     """seed of the samples and the bootstrap"""
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
+    runs_dir: str = "runs"
+    """folder the run folder <runs_dir>/<run_name>/ is written in"""
     wandb_mode: str = "offline"
     """wandb mode: online, offline or disabled"""
     wandb_project: str = "pasta"
@@ -154,7 +156,7 @@ if __name__ == "__main__":
     causal = ckpt["objective"] == "c-gpt"
     context_steps = ckpt["args"].get("context_steps", 0)
     run_name = f"{ckpt['objective']}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
+    run_dir = os.path.join(args.runs_dir, run_name)
     rng = np.random.default_rng(args.seed)
     from tqdm import tqdm
 

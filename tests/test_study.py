@@ -25,8 +25,9 @@ def test_dry_run_lists_and_skips(tmp_path):
     names = [n for n, _, _, _ in steps]
     # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
     # TD3-BC), the report, the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint,
-    # and the downstream budget: one longer BC run of each C-BERT fine-tuning mode and of no pre-training
-    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 4 and names[-1] == "report"
+    # the downstream budget: one longer BC run of each C-BERT fine-tuning mode and of no pre-training, and the four fine-tuning recipes
+    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 4 + 4 and names[-1] == "report"
+    assert all(c[c.index("--runs-dir") + 1] == str(runs) for n, c, _, _ in steps if n != "report")  # every step writes where the study looks
     budget = {n: (c, needs) for n, c, _, needs in steps if "budget" in n}
     assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
     assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)]
@@ -44,12 +45,17 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: c-bert (all, full)"][1] == "done"
     assert str(done / "checkpoint.pt") in steps["downstream_bc hopper: c-bert (all, probe)"][0]
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
+    started = runs / "hopper__study-bc-mlp__mlp__1__125"  # a downstream run that started and did not finish: resumed
+    started.mkdir()
+    (started / "config.json").write_text("{}")
+    cmd, state = {n: (c, s) for n, c, s, _ in study.plan(args)}["downstream_bc hopper: mlp"]
+    assert state == "partial" and cmd[-2:] == ["--resume", str(started)]
     budget = fake_pretrain(runs, "study-budget-c-bert", 2500, 2500)
     assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
     assert {n: c for n, c, _, _ in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "44 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "48 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -65,7 +71,7 @@ def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, t
     assert abs(study.matched_epochs(str(synthetic_data), "hopper", 2.0) - expected) < 0.01
     steps = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper"))}
     single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
-    assert multi[multi.index("--epochs") + 1] == "2" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 2.0)
+    assert multi[multi.index("--epochs") + 1] == "4" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 4.0)
 
 
 def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
@@ -78,12 +84,13 @@ def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
     assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
 
 
-SMOKE = ["--scale", "smoke", "--objectives", "c-gpt,mtm", "--tasks", "pretrain,zeroshot", "--domains", "hopper", "--poll-seconds", "0.5"]
+SMOKE = ["--scale", "smoke", "--objectives", "c-gpt,mtm", "--tasks", "pretrain,zeroshot", "--domains", "hopper", "--poll-seconds", "0.5",
+         "--runs-dir", "elsewhere/runs"]  # not the scripts' own runs/: every step must write where the study looks
 
 
 def outputs(root):
     """The kinds of files a study wrote: run files by step kind, and the report."""
-    kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "runs" / "*" / "*"))
+    kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "elsewhere" / "runs" / "*" / "*"))
              if os.path.basename(p) in ("checkpoint.pt", "config.json", "metrics.jsonl", "zeroshot.json")}
     return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report" / "*"))}
 
@@ -94,7 +101,7 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tm
     proc = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert proc.returncode == 0 and "submitted 5 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
     records = {r["name"]: r for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))}
-    needs = {n: d for n, _, _, d in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "runs"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
+    needs = {n: d for n, _, _, d in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "elsewhere" / "runs"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
     assert set(records) == set(needs) and all(r["returncode"] == 0 for r in records.values())
     for name, r in records.items():  # nothing started before the steps it needs had ended
         assert all(records[d]["end"] <= r["start"] for d in needs[name]), name
@@ -105,13 +112,14 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tm
     local = run_script("study.py", *SMOKE, *data, cwd=tmp_path / "local")
     assert local.returncode == 0, local.stderr[-3000:]
     assert outputs(tmp_path / "submitit") == outputs(tmp_path / "local") and ("report", "tables.md") in outputs(tmp_path / "local")
+    assert ("study-c-gpt-multi", "checkpoint.pt") in outputs(tmp_path / "local") and not (tmp_path / "local" / "runs").exists()
     # a second submission finds everything done and submits nothing
     again = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[-2000:]
 
 
 def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data, tmp_path):
-    fake_pretrain(tmp_path / "runs", "study-c-gpt-multi", 4, 10)  # a partial pre-training whose checkpoint cannot be read
+    fake_pretrain(tmp_path / "elsewhere" / "runs", "study-c-gpt-multi", 4, 10)  # a partial pre-training whose checkpoint cannot be read
     proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), "--launcher", "submitit", cwd=tmp_path)
     assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
