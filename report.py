@@ -1,8 +1,9 @@
 """Turn many runs into the paper's tables and figures: Table 1, Table 2, Figures 2a, 2b, 3a and 3b, with
 the references beside them (random-feature probe, zero action, dataset-mean action, dataset mean return),
 behaviour cloning's held-out error beside its closed-loop score (a table and bc_held_out_curves.png), the
-pre-training budget curve and the downstream budget curve (longer BC runs, named by `--bc-budget`: a table
-and bc_budget.png).
+pre-training budget curve, the downstream budget curve (longer BC runs, named by `--bc-budget`: a table
+and bc_budget.png) and the fine-tuning recipes compared at equal steps (named by `--recipe`: a table and
+bc_recipes.png).
 
 Reads every `scores.json` (downstream_bc.py, downstream_td3bc.py) and `zeroshot.json` (zeroshot_eval.py)
 under `--runs`, groups them by what their configs say (never by run names), and writes markdown tables
@@ -43,6 +44,9 @@ class Args:
     bc_budget: str = "study-bc-budget-"
     """runs whose --exp-name starts with this are downstream budget curves (study.py's bc-budget task): their held-out curves
     go to bc_budget.png and its table, their scores to no other table or figure"""
+    recipe: str = "study-recipe-"
+    """runs whose --exp-name starts with this compare fine-tuning recipes (study.py's recipe task): they go to bc_recipes.png
+    and its table, their scores to no other table or figure"""
 
 
 def load_runs(root: str, exp_prefix: str = ""):
@@ -61,11 +65,13 @@ def load_runs(root: str, exp_prefix: str = ""):
         def row(method, task, variant, seed, score, **policy):
             return dict(algorithm=run["algorithm"], domain=run["domain"], method=method, task=task, variant=variant, seed=seed, score=score, run=path,
                         exp_name=run.get("args", {}).get("exp_name", ""),
-                        **(dict(objective=None, tokenization=None, finetune=None, multi_domain=None, held_out_mse=None, curve=None) | policy))
+                        **(dict(objective=None, tokenization=None, finetune=None, multi_domain=None, held_out_mse=None, held_out_mse_own=None, curve=None,
+                                recipe=None) | policy))
         for s in run["scores"]:
             rows.append(row(method, s["task"], s["variant"], s["seed"], s["score"], objective=run.get("objective"), tokenization=run.get("tokenization"),
                             finetune=run["finetune"] if method == "pretrained" else None, multi_domain=len(pre) > 1 if method == "pretrained" else None,
-                            held_out_mse=s.get("held_out_mse"), curve=curves.get(str(s["seed"]))))
+                            held_out_mse=s.get("held_out_mse"), held_out_mse_own=s.get("held_out_mse_own_actions"), curve=curves.get(str(s["seed"])),
+                            recipe=recipe_label(run.get("args", {}))))
         # the reference policies of the run's own rollouts, a row each with the run as its "seed": every run re-measures them
         n_runs += 1
         for ref, results in run.get("references", {}).items():
@@ -78,6 +84,20 @@ def load_runs(root: str, exp_prefix: str = ""):
         if z.get("args", {}).get("exp_name", "").startswith(exp_prefix):
             zeroshot.append(z)
     return rows, zeroshot
+
+
+def recipe_label(args: dict) -> str:
+    """A BC run's fine-tuning recipe as its config gives it, e.g. 'cosine (warm-up 5%), AdamW wd 0.01, betas 0.9/0.95, clip 1, head lr 0.001'."""
+    if not args:
+        return "unknown"
+    parts = ["constant" if args.get("lr_schedule", "constant") == "constant" else f"cosine (warm-up {100 * args.get('warmup_fraction', 0):g}%)",
+             f"lr {args.get('learning_rate', 3e-4):g}"]
+    parts += [f"AdamW wd {args['weight_decay']:g}"] if args.get("weight_decay") else []
+    parts += [f"betas {args['adam_betas'][0]:g}/{args['adam_betas'][1]:g}"] if list(args.get("adam_betas", [0.9, 0.999])) != [0.9, 0.999] else []
+    parts += [f"clip {args['grad_clip']:g}"] if args.get("grad_clip") else []
+    parts += [f"head lr {args['head_lr']:g}"] if args.get("head_lr") else []
+    parts += [f"dropout {args['dropout']:g}"] if args.get("dropout") else []
+    return ", ".join(parts)
 
 
 def score_matrix(rows):
@@ -166,14 +186,17 @@ def tables(rows, reps, seed):
             mats = [score_matrix(select(sel, method=m)) for m in ("random features", "zero-action", "dataset-mean-action", "dataset-return")]
             lines.append(f"| {domain} | {task} | " + " | ".join(cell(None if m is None else estimate(m, "mean", reps, seed)) for m in mats) + " |")
     lines += ["", "## Open loop and closed loop (behaviour cloning, standard task)", "",
-              "The closed-loop score beside the policy's action MSE on held-out episodes (open loop, at the end of training, mean over seeds).", "",
-              "| Domain | Policy | Score | Held-out action MSE |", "| --- | --- | --- | --- |"]
+              "The closed-loop score beside the policy's action MSE on held-out episodes (open loop, at the end of training, mean over seeds): "
+              "with the dataset's past actions in each window, as in training, and with the policy's own past actions, as in a rollout "
+              "(the same for the raw MLP, which reads no past actions).", "",
+              "| Domain | Policy | Score | Held-out action MSE | with its own past actions |", "| --- | --- | --- | --- | --- |"]
     for domain in DOMAINS:
         sel = [r for r in select(rows, domain=domain, algorithm="bc", task="standard") if r["held_out_mse"] is not None]
         for label, group in sorted(groups_of(sel).items()):
             m = score_matrix(group)
+            own = [r["held_out_mse_own"] for r in group if r["held_out_mse_own"] is not None]
             lines.append(f"| {domain} | {label} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} | "
-                         f"{np.mean([r['held_out_mse'] for r in group]):.4f} |")
+                         f"{np.mean([r['held_out_mse'] for r in group]):.4f} | {f'{np.mean(own):.4f}' if own else '—'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -293,6 +316,40 @@ def bc_budget_table(budget_rows, rows):
     return "\n".join(lines) + "\n"
 
 
+def recipe_curves(recipe_rows):
+    """{(domain, policy, recipe): (steps, held-out MSE per step (mean over seeds), rows of the standard task)} of the recipe runs."""
+    out = {}
+    for r in select(recipe_rows, task="standard"):
+        if r["curve"]:
+            label = next(iter(groups_of([r])))
+            out.setdefault((r["domain"], label, r["recipe"]), []).append(r)
+    curves = {}
+    for key, group in sorted(out.items()):
+        by_step = {}
+        for r in {(r["run"], r["seed"]): r for r in group}.values():
+            for step, _, mse in r["curve"]:
+                by_step.setdefault(step, []).append(mse)
+        steps = sorted(by_step)
+        curves[key] = (steps, [float(np.mean(by_step[k])) for k in steps], group)
+    return curves
+
+
+def recipe_table(recipe_rows, reps, seed):
+    """Markdown of the fine-tuning recipes at equal steps, after a blank line; empty without recipe runs."""
+    if not (curves := recipe_curves(recipe_rows)):
+        return ""
+    lines = ["", "## Fine-tuning recipes at equal steps (behaviour cloning, standard task)", "",
+             "Held-out action MSE at the end (mean over seeds; with the dataset's and with the policy's own past actions) and the closed-loop "
+             "score, mean over seeds [95% CI].", "",
+             "| Domain | Policy | Recipe | Steps | Seeds | Held-out MSE | with its own past actions | Score |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for (domain, label, recipe), (steps, mse, group) in curves.items():
+        own = [r["held_out_mse_own"] for r in group if r["held_out_mse_own"] is not None]
+        m = score_matrix(group)
+        lines.append(f"| {domain} | {label} | {recipe} | {steps[-1]} | {len({r['seed'] for r in group})} | {mse[-1]:.4f} | "
+                     f"{f'{np.mean(own):.4f}' if own else '—'} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} |")
+    return "\n".join(lines) + "\n"
+
+
 def zeroshot_table(zeroshot):
     """Markdown of Figure 2b's numbers (`zeroshot_errors`)."""
     errs = zeroshot_errors(zeroshot)
@@ -304,7 +361,7 @@ def zeroshot_table(zeroshot):
     return "\n".join(lines) + "\n"
 
 
-def figures(rows, zeroshot, out, reps, seed, budget_rows=()):
+def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
     """Figures 2a, 2b, 3a, 3b (the reference policies as black lines), the held-out BC curves and the
     downstream budget curves (`budget_rows`) as PNG files; methods without runs are left out of a figure."""
     import matplotlib
@@ -416,6 +473,15 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=()):
         ax.set_title("Downstream budget: held-out error of longer BC runs")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_budget.png"), dpi=100), plt.close(fig)
         written.append("bc_budget.png")
+    # the fine-tuning recipes: held-out error against steps, mean over seeds
+    if curves := recipe_curves(recipe_rows):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for i, ((domain, label, recipe), (steps, mse, _)) in enumerate(curves.items()):
+            ax.plot(steps, mse, marker=".", color=f"C{i}", label=f"{label}: {recipe}" + (f" ({domain})" if len({k[0] for k in curves}) > 1 else ""))
+        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_yscale("log"), ax.legend(fontsize=6)
+        ax.set_title("Fine-tuning recipes at equal steps (mean over seeds)")
+        fig.tight_layout(), fig.savefig(os.path.join(out, "bc_recipes.png"), dpi=100), plt.close(fig)
+        written.append("bc_recipes.png")
     return written
 
 
@@ -469,14 +535,17 @@ if __name__ == "__main__":
     rows, zeroshot = load_runs(args.runs, args.exp_prefix)
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
-    is_budget = [bool(args.bc_budget) and r["exp_name"].startswith(args.bc_budget) for r in rows]
-    budget_rows, rows = [r for r, b in zip(rows, is_budget) if b], [r for r, b in zip(rows, is_budget) if not b]
+    kind = ["budget" if args.bc_budget and r["exp_name"].startswith(args.bc_budget) else "recipe" if args.recipe and r["exp_name"].startswith(args.recipe)
+            else "study" for r in rows]
+    budget_rows, recipe_rows, rows = ([r for r, k in zip(rows, kind) if k == want] for want in ("budget", "recipe", "study"))
     os.makedirs(args.out, exist_ok=True)
-    md = tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
+    md = (tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
+          + recipe_table(recipe_rows, args.reps, args.seed))
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
-    written = figures(rows, zeroshot, args.out, args.reps, args.seed, budget_rows)
+    written = figures(rows, zeroshot, args.out, args.reps, args.seed, budget_rows, recipe_rows)
     print(md)
     print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len({r['run'] for r in budget_rows})} downstream budget runs, "
+          f"{len({r['run'] for r in recipe_rows})} recipe runs, "
           f"{len(zeroshot)} zero-shot runs -> "
           f"{os.path.join(args.out, 'tables.md')}, {', '.join(written) or 'no figures'}")

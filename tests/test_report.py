@@ -233,3 +233,27 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     assert budget["c-bert probe"][6:] == ["yes", "0.250"]
     assert budget["mlp (the study's BC runs, mean of 3 seeds)"][3:7] == ["0.0800", "0.0800", "0.0%", "yes"]
     assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "a", "bc", "hopper", scores=sensor_scores(np.random.default_rng(7)), exp_name="study-bc-c-bert-all-full")
+    curve = [[k, 0.5, 0.3 - k / 10000] for k in range(100, 1001, 100)]
+    for name, args, score in (("constant", {}, 7.0), ("cosine", {"lr_schedule": "cosine", "warmup_fraction": 0.05, "weight_decay": 0.01,
+                                                               "adam_betas": [0.9, 0.95], "grad_clip": 1.0, "head_lr": 1e-3}, 9.0)):
+        scores = {("standard", "standard", s): score + s for s in (1, 2, 3)}
+        write_run(runs, name, "bc", "hopper", scores=scores, exp_name=f"study-recipe-{name}", extra={"held_out_curves": {str(s): curve for s in (1, 2, 3)}})
+        out = json.load(open(runs / name / "scores.json"))
+        out["args"] |= args
+        out["scores"] = [r | {"held_out_mse": 0.2, "held_out_mse_own_actions": 0.25 if name == "constant" else 0.21} for r in out["scores"]]
+        json.dump(out, open(runs / name / "scores.json", "w"))
+    proc = run_script("report.py", "--runs", str(runs), "--out", str(tmp_path / "out"), "--reps", "200", "--exp-prefix", "study-", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    md = (tmp_path / "out" / "tables.md").read_text()
+    before = md.split("## Fine-tuning recipes")[0]
+    assert "9.000" not in before and "11.000" not in before  # the recipe runs' scores are in no other table
+    table = {c[2]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Fine-tuning recipes") if line.startswith("| hopper"))}
+    assert set(table) == {"constant, lr 0.0003", "cosine (warm-up 5%), lr 0.0003, AdamW wd 0.01, betas 0.9/0.95, clip 1, head lr 0.001"}
+    const = table["constant, lr 0.0003"]
+    assert const[1] == "c-bert full" and const[3:7] == ["1000", "3", f"{0.3 - 0.1:.4f}", "0.2500"] and const[7].startswith("9.000 [8.000, 10.000]")
+    assert (tmp_path / "out" / "bc_recipes.png").read_bytes()[:4] == b"\x89PNG"
