@@ -346,10 +346,18 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
         self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
 
-    def forward(self, x, attn_mask, causal):
+    def forward(self, x, attn_mask, causal, query=None):
         B, T, D = x.shape
         q, k, v = self.qkv(x).view(B, T, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)  # (B, H, T, hd)
         q, k = rotary(q, self.rope_base), rotary(k, self.rope_base)
+        if query is not None:  # one query per sequence, at position query[b]: its row of the mask
+            rows = torch.arange(B, device=x.device)
+            q = q[rows, :, query][:, :, None]  # (B, H, 1, hd)
+            if attn_mask is not None:
+                attn_mask = attn_mask[rows, :, query][:, :, None]  # (B, 1, 1, T)
+            elif causal:
+                attn_mask = (torch.arange(T, device=x.device) <= query[:, None])[:, None, None, :]
+            causal, T = False, 1
         drop = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=drop, is_causal=causal and attn_mask is None)
         return self.proj(y.transpose(1, 2).reshape(B, T, D))
@@ -363,9 +371,13 @@ class Block(nn.Module):
         hidden = cfg.mlp_ratio * cfg.n_embd
         self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, hidden), nn.GELU(), nn.Linear(hidden, cfg.n_embd), nn.Dropout(cfg.dropout))
 
-    def forward(self, x, attn_mask, causal):
-        x = x + self.attn(self.ln1(x), attn_mask, causal)
-        return x + self.mlp(self.ln2(x))
+    def forward(self, x, attn_mask, causal, query=None):
+        """(B, T, D) -> (B, T, D); with `query` (B,), only position query[b] of each sequence: (B, D)."""
+        if query is None:
+            x = x + self.attn(self.ln1(x), attn_mask, causal)
+            return x + self.mlp(self.ln2(x))
+        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(self.ln1(x), attn_mask, causal, query)  # (B, 1, D)
+        return (x_q + self.mlp(self.ln2(x_q)))[:, 0]
 
 
 class Transformer(nn.Module):
@@ -374,7 +386,10 @@ class Transformer(nn.Module):
     forward(tokens, components, valid, causal) -> final hidden states (B, T, n_embd), after the last
     LayerNorm; `logits(hidden)` -> (B, T, num_bins). Pass `embeddings` (B, T, n_embd) instead of
     `tokens` to feed already-embedded inputs (the modality-level baselines). `valid` (B, T) marks real
-    tokens: padded keys are never attended to, so padding cannot change real positions.
+    tokens: padded keys are never attended to, so padding cannot change real positions. With `query`
+    (B,), the result is the hidden state at position query[b] only, (B, n_embd): the last block then
+    computes one position instead of T (a representation T(s) reads one). forward = top(trunk(...)):
+    `trunk` is everything before the last block (what last-layer fine-tuning can cache), `top` the rest.
     """
 
     def __init__(self, cfg: TransformerConfig, with_head: bool = True):
@@ -401,26 +416,37 @@ class Transformer(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def forward(self, tokens=None, components=None, valid=None, causal: bool = False, embeddings=None):
+    def forward(self, tokens=None, components=None, valid=None, causal: bool = False, embeddings=None, query=None):
+        return self.top(self.trunk(tokens, components, valid, causal, embeddings), valid, causal, query)
+
+    @staticmethod
+    def attention_mask(valid, causal: bool):
+        """(B, 1, T, T) real keys only, causal if asked, or None where every token is real (SDPA's own causal flag then)."""
+        # on the GPU the mask is always built: asking whether every token is real would stall the host
+        if valid is None or (not valid.is_cuda and bool(valid.all())):
+            return None
+        B, T = valid.shape
+        allowed = valid[:, None, None, :].expand(B, 1, T, T)
+        if causal:
+            allowed = allowed & torch.ones(T, T, dtype=torch.bool, device=valid.device).tril()
+        return allowed | torch.eye(T, dtype=torch.bool, device=valid.device)  # every query sees itself: a padded row is never empty (NaN)
+
+    def trunk(self, tokens=None, components=None, valid=None, causal: bool = False, embeddings=None):
+        """Hidden states (B, T, n_embd) entering the last block."""
         x = self.tok_emb(tokens) if embeddings is None else embeddings  # (B, T, D)
-        B, T, _ = x.shape
-        if T > self.cfg.context_len:
-            raise ValueError(f"sequence of {T} tokens is longer than the context of {self.cfg.context_len}")
+        if x.shape[1] > self.cfg.context_len:
+            raise ValueError(f"sequence of {x.shape[1]} tokens is longer than the context of {self.cfg.context_len}")
         if components is not None:
             x = x + self.comp_emb(components)
-        attn_mask = None
-        # on the GPU the mask is always built: asking whether every token is real would stall the host
-        if valid is not None and (valid.is_cuda or not bool(valid.all())):
-            # (B, 1, T, T): real keys only, causal if asked; every query sees itself, so that padded
-            # rows are never empty (an empty row would give NaN)
-            allowed = valid[:, None, None, :].expand(B, 1, T, T)
-            if causal:
-                allowed = allowed & torch.ones(T, T, dtype=torch.bool, device=x.device).tril()
-            attn_mask = allowed | torch.eye(T, dtype=torch.bool, device=x.device)
+        attn_mask = self.attention_mask(valid, causal)
         x = self.drop(x)
-        for block in self.blocks:
+        for block in self.blocks[:-1]:
             x = block(x, attn_mask, causal)
-        return self.ln_f(x)
+        return x
+
+    def top(self, x, valid=None, causal: bool = False, query=None):
+        """The last block and the final LayerNorm on `trunk`'s hidden states: (B, T, n_embd), or (B, n_embd) at `query`."""
+        return self.ln_f(self.blocks[-1](x, self.attention_mask(valid, causal), causal, query))
 
     def logits(self, hidden):
         return self.head(hidden)  # (B, T, num_bins)
@@ -457,8 +483,8 @@ class ModalityTransformer(nn.Module):
             if bool(rows.any()):
                 yield name, rows
 
-    def forward(self, batch, masked=None, causal: bool = False, predict=None):
-        """batch from `cut_step_windows`; masked (B, T): modality tokens replaced by MASK. -> (B, T, D).
+    def forward(self, batch, masked=None, causal: bool = False, predict=None, query=None):
+        """batch from `cut_step_windows`; masked (B, T): modality tokens replaced by MASK. -> (B, T, D), or (B, D) at `query` (B,).
 
         With `predict`, a list of (B, T) masks, also returns `component_logits` for each, computed inside
         forward so that DistributedDataParallel sees every parameter it uses.
@@ -474,7 +500,7 @@ class ModalityTransformer(nn.Module):
             x[rows] = sub
         if masked is not None:
             x = torch.where(masked[..., None], self.mask_emb.to(x.dtype), x)
-        hidden = self.core(embeddings=x, components=batch["components"], valid=batch["valid"], causal=causal)
+        hidden = self.core(embeddings=x, components=batch["components"], valid=batch["valid"], causal=causal, query=query)
         return hidden if predict is None else (hidden, [self.component_logits(hidden, batch, p) for p in predict])
 
     def component_logits(self, hidden, batch, predicted):

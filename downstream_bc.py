@@ -65,7 +65,7 @@ class Args:
     grad_clip: float = 0.0
     """clip of the gradient's global norm (0: none, the paper's)"""
     dropout: float = 0.0
-    """dropout inside the transformer while it trains (embeddings, attention, MLP; pre-training used none)"""
+    """dropout in the part of the transformer that trains (embeddings, attention, MLP; pre-training used none)"""
     head_hidden: int = 512
     """hidden units of the policy head (paper: 512, GELU)"""
     mlp_hidden: int = 256
@@ -88,6 +88,9 @@ class Args:
     """steps between held-out errors: the policy's action MSE on held-out episodes (the checkpoint's validation split), open loop"""
     val_samples: int = 2048
     """held-out steps the error is measured on (a fixed sample of them)"""
+    cache_gb: float = 8.0
+    """largest cache of a frozen trunk's hidden states kept in memory, GB: last-layer fine-tuning caches them (dataset steps x
+    context x width x 4 bytes) when they fit and the run reads more windows than the dataset has"""
     bootstrap_reps: int = 2000
     """bootstrap resamples of the printed IQM intervals"""
     save_interval: int = 250
@@ -248,17 +251,21 @@ class Policy(nn.Module):
             D = encoder.cfg.n_embd
             self.head = nn.Sequential(nn.Linear(D, args.head_hidden), nn.GELU(), nn.Linear(args.head_hidden, spec.act_dim))
 
-    def representation(self, window):
+    def representation(self, window=None, features=None, trunk=None):
+        """(B, D) T(s_t), the hidden state of the last observed token (the last block computes only that one); `features`: cached
+        T(s) of a frozen transformer; `trunk`: cached hidden states entering its last block (with the window's valid and length)."""
+        if features is not None:
+            return features
+        if trunk is not None:
+            return self.encoder.top(trunk, window["valid"], self.causal, window["length"] - 1)
         if isinstance(self.encoder, common.ModalityTransformer):
-            hidden = self.encoder(window)
-        else:
-            hidden = self.encoder(window["tokens"], window["components"], window["valid"], causal=self.causal)  # (B, T, D)
-        return hidden[torch.arange(len(hidden)), window["length"] - 1]  # the last observed token, s_t
+            return self.encoder(window, query=window["length"] - 1)
+        return self.encoder(window["tokens"], window["components"], window["valid"], causal=self.causal, query=window["length"] - 1)
 
-    def forward(self, window=None, obs=None, features=None):
+    def forward(self, window=None, obs=None, features=None, trunk=None):
         if self.encoder is None:
             return torch.tanh(self.head((obs - self.obs_mean) / self.obs_std))
-        return torch.tanh(self.head(self.representation(window) if features is None else features))  # features: cached T(s)
+        return torch.tanh(self.head(self.representation(window, features, trunk)))
 
 
 @torch.no_grad()
@@ -268,6 +275,19 @@ def dataset_representations(policy, windows, num_steps: int, device, batch_size:
     ends = torch.arange(num_steps).split(batch_size)
     return torch.cat([policy.representation({k: v.to(device) for k, v in windows(e).items()}).float().cpu()
                       for e in tqdm(ends, desc="caching T(s) of the dataset", leave=False)])
+
+
+@torch.no_grad()
+def dataset_trunk(policy, windows, num_steps: int, device, batch_size: int = 256):
+    """(num_steps, T, D) hidden states entering the last block of every dataset step's window, on the CPU, for a
+    component-level transformer whose other blocks are frozen (last-layer fine-tuning)."""
+    out = None
+    for e in tqdm(torch.arange(num_steps).split(batch_size), desc="caching the frozen blocks' output", leave=False):
+        w = {k: v.to(device) for k, v in windows(e).items()}
+        h = policy.encoder.trunk(w["tokens"], w["components"], w["valid"], causal=policy.causal).float().cpu()
+        out = torch.empty(num_steps, *h.shape[1:]) if out is None else out
+        out[e] = h
+    return out
 
 
 if __name__ == "__main__":
@@ -318,6 +338,9 @@ if __name__ == "__main__":
             return {"obs": torch.from_numpy(obs[ends.numpy()]).to(device)}
         if features is not None:
             return {"features": features[ends].to(device)}
+        if trunk_cache is not None:
+            w = windows(tokens, episode_start, ends)
+            return {"window": {"valid": w["valid"].to(device), "length": w["length"].to(device)}, "trunk": trunk_cache[ends].to(device)}
         return {"window": {k: v.to(device) for k, v in windows(tokens, episode_start, ends).items()}}
 
     @torch.no_grad()
@@ -355,6 +378,10 @@ if __name__ == "__main__":
     # probing freezes the transformer: compute T(s) once per dataset step when that is cheaper than per batch
     cache = (args.baseline == "random" or args.baseline == "none" and args.finetune == "probe") and len(obs) < args.num_steps * args.batch_size
     features = None
+    # last-layer fine-tuning freezes every block but the last: cache the hidden states entering it, where they fit in memory
+    cache_trunk = (args.baseline == "none" and args.finetune == "last-layer" and not modality and len(obs) < args.num_steps * args.batch_size
+                   and len(obs) * ckpt["model_config"]["context_len"] * ckpt["model_config"]["n_embd"] * 4 <= args.cache_gb * 2**30)
+    trunk_cache = None
 
     run_name = f"{args.domain}__{args.exp_name}__{args.baseline if args.baseline != 'none' else ckpt['objective'] + '-' + args.finetune}__{args.seed}__{int(time.time())}"
     run_dir, wandb_id = os.path.join(args.runs_dir, run_name), uuid.uuid4().hex[:12]
@@ -402,23 +429,23 @@ if __name__ == "__main__":
                 with torch.random.fork_rng():
                     torch.manual_seed(args.seed if args.baseline == "random" else seed)
                     encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
-        if encoder is not None and args.dropout > 0 and {"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune) != "probe":
-            for m in encoder.modules():
+        policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
+        if cache and features is None:  # the same frozen weights for every seed
+            features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
+        if cache_trunk and trunk_cache is None:
+            trunk_cache = dataset_trunk(policy.eval(), lambda ends: windows(tokens, episode_start, ends), len(obs), device)
+        if encoder is not None:
+            core = encoder.core if modality else encoder
+            trains = {"probe": [], "last-layer": [core.blocks[-1]], "full": [encoder]}[{"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune)]
+            for p in encoder.parameters():
+                p.requires_grad_(False)
+            for m in (m for part in trains for m in part.modules()):  # what trains gets its gradients, and the dropout asked for
+                for p in m.parameters(recurse=False):
+                    p.requires_grad_(True)
                 if isinstance(m, nn.Dropout):
                     m.p = args.dropout
                 elif isinstance(m, common.SelfAttention):
                     m.dropout = args.dropout
-        policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
-        if cache and features is None:  # the same frozen weights for every seed
-            features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
-        if encoder is not None:
-            core = encoder.core if modality else encoder
-            trainable = {"probe": [], "last-layer": list(core.blocks[-1].parameters()),
-                         "full": list(encoder.parameters())}[{"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune)]
-            for p in encoder.parameters():
-                p.requires_grad_(False)
-            for p in trainable:
-                p.requires_grad_(True)
         # ---------------------------------------------------------------------- behaviour cloning
         optimizer = torch.optim.AdamW(param_groups(policy, args), betas=args.adam_betas)
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, args))

@@ -237,6 +237,27 @@ def test_padding_does_not_change_real_positions(causal):
     torch.testing.assert_close(a[:, :20], c, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("causal", [False, True])
+@pytest.mark.parametrize("padded", [False, True])
+def test_one_query_in_the_last_block_gives_that_position_of_the_full_output(causal, padded):
+    """query=(B,) positions: the last block computes those alone, and they equal the full forward's rows; trunk + top is forward."""
+    model, (tokens, comps) = small_model(), random_batch()
+    B, T = tokens.shape
+    valid = torch.ones_like(tokens, dtype=torch.bool)
+    query = torch.tensor([T - 1, 5, 19, 0][:B] + [T - 1] * max(0, B - 4))
+    if padded:
+        for b, q in enumerate(query):
+            valid[b, q + 1 :] = False
+    model.train()  # dropout is 0: train and eval agree, and the query path has gradients
+    full = model(tokens, comps, valid, causal=causal)
+    one = model(tokens, comps, valid, causal=causal, query=query)
+    assert one.shape == (B, model.cfg.n_embd)
+    torch.testing.assert_close(one, full[torch.arange(B), query], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(model.top(model.trunk(tokens, comps, valid, causal), valid, causal), full)
+    one.sum().backward()
+    assert model.blocks[0].attn.qkv.weight.grad.abs().sum() > 0
+
+
 def test_component_embedding_and_embeddings_input():
     model, (tokens, comps) = small_model(), random_batch()
     with torch.no_grad():

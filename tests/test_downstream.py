@@ -148,7 +148,8 @@ def check_scores(out, seeds=(1, 2)):
 
 @pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
 def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
-    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune)
+    longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer)
     check_scores(out)
     before = torch.load(tiny_checkpoint, weights_only=False)["model"]
     after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
@@ -198,6 +199,12 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
         direct = policy.representation(windows(ends))
         assert torch.allclose(features[ends], direct, atol=1e-5)
         assert torch.allclose(policy(features=features[ends]), policy(window=windows(ends)), atol=1e-5)
+    # last-layer fine-tuning caches the hidden states entering the last block: the same policy output from them
+    trunk = D.dataset_trunk(policy, windows, len(obs), "cpu", batch_size=7)
+    assert trunk.shape == (len(obs), ckpt["model_config"]["context_len"], encoder.cfg.n_embd)
+    with torch.no_grad():
+        w = windows(ends)
+        assert torch.allclose(policy(trunk=trunk[ends], window={"valid": w["valid"], "length": w["length"]}), policy(window=w), atol=1e-5)
 
 
 @pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
