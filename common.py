@@ -18,6 +18,7 @@ components 1..K, action components K+1..K+L); the environment token and padding 
 """
 
 import math
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -524,7 +525,11 @@ class ModalityTransformer(nn.Module):
 
 
 def model_from_checkpoint(ckpt: dict) -> nn.Module:
-    """Rebuild the pre-trained model of a pasta_*.py checkpoint (either tokenization level), weights loaded."""
+    """Rebuild the pre-trained model of a pasta_*.py checkpoint (either tokenization level), weights loaded. A checkpoint
+    describes itself: objective, tokenization and attention ('causal' or 'bidirectional'), which the downstream scripts read."""
+    if "attention" not in ckpt:  # written before checkpoints carried it: the attention its script used then
+        ckpt["attention"] = "causal" if ckpt["objective"] == "c-gpt" else "bidirectional"
+        print(f"notice: this {ckpt['objective']} checkpoint does not say its attention; taken as {ckpt['attention']}, as its script pre-trained it", file=sys.stderr)
     cfg = TransformerConfig(**ckpt["model_config"])
     model = ModalityTransformer(cfg, list(ckpt["domains"])) if ckpt["tokenization"] == "modality" else Transformer(cfg)
     model.load_state_dict(ckpt["model"])

@@ -324,7 +324,7 @@ if __name__ == "__main__":
     val_steps = torch.from_numpy(np.sort(np.random.default_rng(1).choice(np.flatnonzero(held_out), min(args.val_samples, int(held_out.sum())), replace=False)))
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
     modality = ckpt is not None and ckpt["tokenization"] == "modality"
-    causal = ckpt is not None and ckpt["objective"] == "c-gpt"
+    causal = ckpt is not None and ckpt["attention"] == "causal"  # as it was pre-trained
     context_len = ckpt["model_config"]["context_len"] if ckpt else 0
     context_steps = (ckpt["args"].get("context_steps", 0) or common.matching_steps(args.domain, context_len)) if ckpt else 0
 

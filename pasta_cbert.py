@@ -22,7 +22,7 @@ import tyro
 
 import common
 
-OBJECTIVE, TOKENIZATION = "c-bert", "component"
+OBJECTIVE, TOKENIZATION, ATTENTION = "c-bert", "component", "bidirectional"  # what the checkpoint says of itself: downstream scripts read it
 
 
 @dataclass
@@ -180,7 +180,7 @@ def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wa
     ckpt = {
         "model": model.state_dict(), "model_config": asdict(cfg), "tokenizer": asdict(tokenizer),
         "domains": {name: asdict(common.DOMAINS[name]) for name in data}, "val_episodes": {name: d["val_episodes"] for name, d in data.items()},
-        "objective": OBJECTIVE, "tokenization": TOKENIZATION, "args": asdict(args), "step": step,
+        "objective": OBJECTIVE, "tokenization": TOKENIZATION, "attention": ATTENTION, "args": asdict(args), "step": step,
         "optimizer": optimizer.state_dict(), "wandb_id": wandb_id,
     }
     torch.save(ckpt, path + ".tmp")
@@ -267,7 +267,7 @@ if __name__ == "__main__":
         wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, id=wandb_id,
                    resume="allow", config=asdict(args), dir=run_dir)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({"args": asdict(args), "command": " ".join(sys.argv), "objective": OBJECTIVE, "tokenization": TOKENIZATION,
+            json.dump({"args": asdict(args), "command": " ".join(sys.argv), "objective": OBJECTIVE, "tokenization": TOKENIZATION, "attention": ATTENTION,
                        "parameters": raw_model.num_parameters(), "total_steps": total_steps, "world_size": world}, f, indent=2)
         val_loss, val_acc, marginal_ce = evaluate()
         wandb.summary["val/marginal_ce"] = marginal_ce

@@ -22,7 +22,7 @@ import tyro
 
 import common
 
-OBJECTIVE, TOKENIZATION = "c-gpt", "component"
+OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt", "component", "causal"  # what the checkpoint says of itself: downstream scripts read it
 
 
 @dataclass
@@ -147,7 +147,7 @@ def marginal_log_probs(data, tokenizer):
 def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
     device = next(model.parameters()).device
-    hidden = model(batch["tokens"].to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=True)  # (B, T, D)
+    hidden = model(batch["tokens"].to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=ATTENTION == "causal")  # (B, T, D)
     # the output at position t predicts token t + 1; only state and action tokens are targets
     kinds = batch["kinds"][:, 1:]
     is_target = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # (B, T - 1)
@@ -164,7 +164,7 @@ def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wa
     ckpt = {
         "model": model.state_dict(), "model_config": asdict(cfg), "tokenizer": asdict(tokenizer),
         "domains": {name: asdict(common.DOMAINS[name]) for name in data}, "val_episodes": {name: d["val_episodes"] for name, d in data.items()},
-        "objective": OBJECTIVE, "tokenization": TOKENIZATION, "args": asdict(args), "step": step,
+        "objective": OBJECTIVE, "tokenization": TOKENIZATION, "attention": ATTENTION, "args": asdict(args), "step": step,
         "optimizer": optimizer.state_dict(), "wandb_id": wandb_id,
     }
     torch.save(ckpt, path + ".tmp")
@@ -251,7 +251,7 @@ if __name__ == "__main__":
         wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, id=wandb_id,
                    resume="allow", config=asdict(args), dir=run_dir)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({"args": asdict(args), "command": " ".join(sys.argv), "objective": OBJECTIVE, "tokenization": TOKENIZATION,
+            json.dump({"args": asdict(args), "command": " ".join(sys.argv), "objective": OBJECTIVE, "tokenization": TOKENIZATION, "attention": ATTENTION,
                        "parameters": raw_model.num_parameters(), "total_steps": total_steps, "world_size": world}, f, indent=2)
         val_loss, val_acc, marginal_ce = evaluate()
         wandb.summary["val/marginal_ce"] = marginal_ce

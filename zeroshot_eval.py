@@ -153,7 +153,7 @@ if __name__ == "__main__":
     if absent:
         raise SystemExit(f"error: domain(s) {absent} are not in the checkpoint, which was trained on {', '.join(ckpt['domains'])}")
     modality = ckpt["tokenization"] == "modality"
-    causal = ckpt["objective"] == "c-gpt"
+    causal = ckpt["attention"] == "causal"  # as it was pre-trained
     context_steps = ckpt["args"].get("context_steps", 0)
     run_name = f"{ckpt['objective']}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, run_name)

@@ -1,0 +1,37 @@
+"""A new variant is one copied file: a copy of pasta_cgpt.py under another objective name runs downstream exactly as the original."""
+
+import json
+import os
+import shutil
+
+from conftest import ROOT, run_script
+
+TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2", "--epochs", "0.3",
+        "--wandb-mode", "disabled"]
+BC = ["--domain", "hopper", "--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--val-interval", "3",
+      "--no-sensor-failure", "--no-dynamics-change", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
+
+
+def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data, tmp_path):
+    source = open(os.path.join(ROOT, "pasta_cgpt.py")).read()
+    assert source.count('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",') == 1
+    (tmp_path / "pasta_mygpt.py").write_text(source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "my-gpt",'))
+    out = {}
+    for name, script in (("c-gpt", os.path.join(ROOT, "pasta_cgpt.py")), ("my-gpt", str(tmp_path / "pasta_mygpt.py"))):
+        folder = tmp_path / name
+        folder.mkdir()
+        env = {"PYTHONPATH": ROOT, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+        proc = run_script(script, "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--exp-name", "pre", cwd=folder, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        (ckpt,) = folder.glob("runs/*__pre__*/checkpoint.pt")
+        for argv in (["zeroshot_eval.py", "--checkpoint", str(ckpt), "--num-samples", "12", "--bootstrap-reps", "50", "--wandb-mode", "disabled"],
+                     ["downstream_bc.py", "--checkpoint", str(ckpt), "--data-dir", str(synthetic_data), "--finetune", "full", *BC]):
+            proc = run_script(*argv, cwd=folder, env=env)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            assert "notice" not in proc.stderr  # the checkpoint says its attention: nothing is guessed
+        (z,) = folder.glob("runs/*zeroshot_eval*/zeroshot.json")
+        (bc,) = folder.glob("runs/*downstream_bc*/scores.json")
+        z, bc = json.load(open(z)), json.load(open(bc))
+        assert z["objective"] == bc["objective"] == name
+        out[name] = (z["results"], bc["held_out_curves"], bc["held_out_mse_own_actions"], [s["score"] for s in bc["scores"]])
+    assert out["my-gpt"] == out["c-gpt"]  # the same numbers: the copy is run causally, as it was pre-trained
