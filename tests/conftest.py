@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (--capture-video): MuJoCo reads it when first imported
+
 import common
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -14,7 +14,7 @@ from conftest import run_script
 TINY = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
         "--wandb-mode", "disabled"]
 FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50", "--val-interval", "3",
-        "--wandb-mode", "disabled"]
+        "--save-model", "--wandb-mode", "disabled"]
 
 
 def test_sensor_mask_zeroes_exactly_the_chosen_coordinate():
@@ -271,3 +271,39 @@ def run_downstream_dir(script, folder, argv, env):
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (folder / "runs").iterdir()
     return json.load(open(run_dir / "scores.json")), run_dir
+
+
+def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
+    """A real render (MuJoCo on EGL): one 240 x 320 RGB frame per recorded step, the hopper moving between them."""
+    import imageio
+    from brax import envs
+
+    D.renderer_check()
+    reset, step = hopper_env
+    policy = Recorder(3, 30)
+    keep = D.sensor_mask(np.array([-1, -1, -1]), 11)
+    spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
+    total, trajectories = D.rollout(policy, reset, step, keep, 5, 30, spec, tok, lambda h, f, e: common.cut_windows(h, f, e, "hopper", tok, 128), "cpu",
+                                    record=(0, 2))
+    assert set(trajectories) == {0, 2} and 0 < len(trajectories[0]) <= len(policy.seen)
+    env = envs.get_environment("hopper", backend="positional")
+    frames = D.render_video(env.sys.mj_model, trajectories[0], str(tmp_path / "v" / "standard_seed1.mp4"), fps=1 / env.dt)
+    assert frames.shape == (len(trajectories[0]), 240, 320, 3) and frames.dtype == np.uint8
+    assert len({f.tobytes() for f in frames}) > len(frames) // 2  # the picture changes as the hopper moves
+    assert len(imageio.mimread(str(tmp_path / "v" / "standard_seed1.mp4"))) == len(frames)
+
+
+def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
+    argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--no-dynamics-change", "--num-sensors", "2"]
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1")
+    videos = sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir())
+    assert videos == ["sensor_1_seed1.mp4", "sensor_1_seed2.mp4", "standard_seed1.mp4", "standard_seed2.mp4"]
+    assert (run_dir / "policy_seed1.pt").exists() and (run_dir / "policy_seed2.pt").exists()
+    again = tmp_path / "again"
+    again.mkdir()
+    run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
+    assert [s["score"] for s in out2["scores"]] == [s["score"] for s in out["scores"]]  # the saved policies, evaluated again: the same episodes
+    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx([c[-1][2] for c in out["held_out_curves"].values()])
+    bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "gravity_x4",
+                     "--wandb-mode", "disabled", cwd=tmp_path)
+    assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
