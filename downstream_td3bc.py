@@ -98,6 +98,15 @@ class Args:
     cache_gb: float = 8.0
     """largest cache of a frozen trunk's hidden states kept in memory, GB: last-layer fine-tuning caches them (dataset steps x
     context x width x 4 bytes) when they fit and the run reads more windows than the dataset has"""
+    capture_video: bool = False
+    """render one evaluation episode per seed of each --video-settings to videos/<run_name>/<setting>_seed<k>.mp4 (and wandb); on the CPU
+    about 0.1 s per 240 x 320 frame, so up to 2 minutes per 1000-step episode (the rollouts themselves are unchanged)"""
+    video_settings: tuple[str, ...] = ("standard",)
+    """the evaluation variants rendered with --capture-video: standard, and any of sensor_<i> and gravity_x<g> evaluated (e.g. sensor_0 gravity_x4)"""
+    save_model: bool = False
+    """save each seed's trained policy beside scores.json (policy_seed<k>.pt), to evaluate or render it again with --load-model"""
+    load_model: str | None = None
+    """a run folder written with --save-model (same policy, domain and checkpoint): evaluate its seeds' saved policies instead of training"""
     bootstrap_reps: int = 2000
     """bootstrap resamples of the printed IQM intervals"""
     save_interval: int = 250
@@ -129,6 +138,11 @@ def check_args(args: Args):
         raise SystemExit("error: --checkpoint is needed (or --baseline mlp)")
     if args.resume and not os.path.exists(os.path.join(args.resume, "config.json")):
         raise SystemExit(f"error: --resume {args.resume}: no config.json there (not a run folder of this script)")
+    variants = [v for _, v, _, _ in evaluation_settings(args)]
+    if args.capture_video and (unknown := [v for v in args.video_settings if v not in variants]):
+        raise SystemExit(f"error: --video-settings {unknown[0]!r} is not evaluated in this run; valid: {', '.join(variants)}")
+    if args.load_model and (missing := [s for s in range(args.seed, args.seed + args.seeds) if not os.path.exists(os.path.join(args.load_model, f"policy_seed{s}.pt"))]):
+        raise SystemExit(f"error: --load-model {args.load_model}: no policy_seed{missing[0]}.pt there (was it run with --save-model and these seeds?)")
     if args.domain not in common.DOMAINS:
         raise SystemExit(f"error: unknown domain {args.domain!r}; valid: {', '.join(common.DOMAINS)}")
     if not 0 <= args.num_sensors <= common.DOMAINS[args.domain].obs_dim:
@@ -210,9 +224,10 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
 
 
 @torch.no_grad()
-def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, tokenizer, windows, device):
+def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, tokenizer, windows, device, record=()):
     """Returns (E,) of one episode per env, early termination respected. Each env keeps its own token
-    history, windowed by `windows` exactly as in training (`windows` None: the policy reads raw obs)."""
+    history, windowed by `windows` exactly as in training (`windows` None: the policy reads raw obs).
+    With `record` (env indices), returns ((E,), {env: [(q, qd) of every step until it ends]}) for rendering."""
     import jax
 
     E = len(keep)
@@ -220,7 +235,10 @@ def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, to
     history = torch.full((E * horizon, spec.step_len), tokenizer.pad_token, dtype=torch.long, device=device)
     first = (torch.arange(E * horizon, device=device) // horizon) * horizon  # each env's history is one episode
     total, alive = torch.zeros(E, device=device), torch.ones(E, device=device)
+    trajectories = {e: [] for e in record}
     for t in tqdm(range(horizon), desc=f"rollout seed {seed}, {E} envs", leave=False):
+        for e in [e for e in record if alive[e]]:
+            trajectories[e].append((np.asarray(state.pipeline_state.q[e]), np.asarray(state.pipeline_state.qd[e])))
         o = torch.from_dlpack(state.obs).to(device) * keep  # (E, K), failed sensors read 0
         rows = torch.arange(E, device=device) * horizon + t
         history[rows, : spec.obs_dim] = tokenizer.encode(o, "observations")
@@ -231,7 +249,37 @@ def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, to
         alive *= 1.0 - torch.from_dlpack(state.done).to(device)
         if not alive.any():
             break
-    return total
+    return (total, trajectories) if record else total
+
+
+def renderer_check():
+    """Start MuJoCo's renderer once (headless: EGL unless MUJOCO_GL says otherwise); a clear error where none can start."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+
+        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 240, 320).close()
+    except Exception as e:  # noqa: BLE001 - whatever the GL back-end raised
+        raise SystemExit(f"error: --capture-video cannot start MuJoCo's renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
+                         "on Debian/Ubuntu install EGL with `apt-get install libegl1 libgl1-mesa-dri`, or set MUJOCO_GL=osmesa (libosmesa6)")
+
+
+def render_video(mj_model, trajectory, path: str, fps: float, height: int = 240, width: int = 320):
+    """(T, H, W, 3) uint8 frames of a recorded trajectory [(q, qd)] from the model's tracking camera, written to `path` (mp4)."""
+    import imageio
+    import mujoco
+
+    renderer, data = mujoco.Renderer(mj_model, height, width), mujoco.MjData(mj_model)
+    frames = []
+    for q, qd in tqdm(trajectory, desc=f"rendering {os.path.basename(path)}", leave=False):
+        data.qpos, data.qvel = q, qd
+        mujoco.mj_forward(mj_model, data)
+        renderer.update_scene(data, camera=0 if mj_model.ncam else -1)
+        frames.append(renderer.render().copy())
+    renderer.close()
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=8)
+    return np.stack(frames)
 
 
 class Policy(nn.Module):
@@ -407,6 +455,12 @@ if __name__ == "__main__":
         if differ := [k for k in now if k not in ("resume", "wandb_mode") and config["args"].get(k) != now[k]]:
             raise SystemExit(f"error: --resume {run_dir}: this command differs from that run's in {', '.join('--' + k.replace('_', '-') for k in differ)}")
         wandb_id = config["wandb_id"]
+    video_env = None
+    if args.capture_video:  # before anything is written: a clear error where no renderer can start
+        renderer_check()
+        from brax import envs
+
+        video_env = envs.get_environment(spec.brax_env, backend=meta.get("backend", "positional"))
     os.makedirs(run_dir, exist_ok=True)
     if not args.resume:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -472,6 +526,9 @@ if __name__ == "__main__":
             torch.set_rng_state(saved["torch_rng"])
             start, curves[seed] = saved["step"], saved["curve"]
             print(f"seed {seed}: resumed at step {start} from {training_path}")
+        if args.load_model:  # a saved policy, evaluated as it is: no training; its held-out error measured once
+            policy.load_state_dict(torch.load(os.path.join(args.load_model, f"policy_seed{seed}.pt"), map_location=device))
+            start, curves[seed] = args.num_steps, [[args.num_steps, None, held_out_error(policy)]]
         policy.train()
         actor_loss = torch.tensor(float("nan"))  # until the first actor update (a resumed run may start between two)
         pbar = tqdm(range(start, args.num_steps), desc=f"TD3-BC seed {seed}", initial=start, total=args.num_steps)
@@ -516,10 +573,20 @@ if __name__ == "__main__":
 
         own[seed] = own_action_error(policy)
         wandb.log({f"seed{seed}/held_out_mse_own_actions": own[seed]}, step=run * args.num_steps + args.num_steps - 1)
-        torch.save(policy.state_dict(), os.path.join(run_dir, f"policy_seed{seed}.pt"))
+        if args.save_model:
+            torch.save(policy.state_dict(), os.path.join(run_dir, f"policy_seed{seed}.pt"))
         policy.eval()
-        returns = rollout(policy, env_reset, env_step, keep, seed, args.episode_length, spec, tokenizer,
-                          None if args.baseline == "mlp" else windows, device).view(S, N).cpu().numpy()
+        record = [i * N for i, (_, variant, _, _) in enumerate(settings) if variant in args.video_settings] if args.capture_video else []
+        returns = rollout(policy, env_reset, env_step, keep, seed, args.episode_length, spec, tokenizer, None if args.baseline == "mlp" else windows, device,
+                          record=record)
+        returns, trajectories = returns if record else (returns, {})
+        returns = returns.view(S, N).cpu().numpy()
+        for e, trajectory in trajectories.items():  # the first env of each rendered setting
+            path, t0 = os.path.join("videos", run_name, f"{settings[e // N][1]}_seed{seed}.mp4"), time.time()
+            frames = render_video(video_env.sys.mj_model, trajectory, path, fps=1.0 / float(video_env.dt))
+            print(f"-> {path}: {len(frames)} frames in {time.time() - t0:.0f} s")
+            if args.wandb_mode != "disabled":
+                wandb.log({f"videos/{settings[e // N][1]}_seed{seed}": wandb.Video(path, format="mp4")})
         seed_scores = []
         for (task, variant, _, _), r in zip(settings, returns):
             score = normalised_score(r, random_return, expert)
