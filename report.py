@@ -22,7 +22,21 @@ import numpy as np
 import tyro
 
 DOMAINS = ("halfcheetah", "hopper", "walker2d", "ant")
-OBJECTIVES = ("c-gpt", "c-bert", "c-mtm", "c-smart", "mtm", "smart")
+PAPER_OBJECTIVES = ("c-gpt", "c-bert", "c-mtm", "c-smart", "mtm", "smart")
+
+
+def objective_colour(objective):
+    """A bar's colour: the paper's six keep theirs, other objectives take the next ones (by name, stable across figures)."""
+    import zlib
+
+    i = PAPER_OBJECTIVES.index(objective) if objective in PAPER_OBJECTIVES else len(PAPER_OBJECTIVES) + zlib.crc32(objective.encode()) % 4
+    return f"C{i}"
+
+
+def objective_order(found):
+    """The objectives of the runs found: the paper's six in the paper's order, then any other (a new variant's) by name."""
+    found = {o for o in found if o}
+    return [o for o in PAPER_OBJECTIVES if o in found] + sorted(found - set(PAPER_OBJECTIVES))
 TASKS = {"IL": ("bc", "standard"), "Off-RL": ("td3bc", "standard"), "Sensor failure": ("bc", "sensor_failure"),
          "Dynamics change": ("bc", "dynamics_change")}
 
@@ -356,7 +370,7 @@ def zeroshot_table(zeroshot):
     lines = ["## Figure 2b: zero-shot modality prediction, multi-domain models", "",
              "MSE in mu-law space, mean over domains [mean of the per-domain 95% bootstrap bounds].", "",
              "| Model | AP | FP | IP |", "| --- | --- | --- | --- |"]
-    for name in [o for o in OBJECTIVES + REFERENCES if o in errs]:
+    for name in [o for o in objective_order(set(errs) - set(REFERENCES)) + list(REFERENCES) if o in errs]:
         lines.append(f"| {name} | {' | '.join(cell(errs[name].get(t)) for t in ('AP', 'FP', 'IP'))} |")
     return "\n".join(lines) + "\n"
 
@@ -372,12 +386,13 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
 
     written = []
     # 2a: IQM per objective, multi-domain pre-training, full fine-tuning, all domains and tasks
-    est = {o: estimate(m, "iqm", reps, seed) for o in OBJECTIVES
+    est = {o: estimate(m, "iqm", reps, seed) for o in objective_order(r["objective"] for r in rows)
            if (m := score_matrix(select(rows, method="pretrained", objective=o, finetune="full", multi_domain=True))) is not None}
     if est:
         fig, ax = plt.subplots(figsize=(6, 3))
         names = list(est)
-        ax.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T, color="tab:blue")
+        ax.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T,
+                color=[objective_colour(n) for n in names])
         for ref, style in (("zero-action", "--"), ("dataset-mean-action", ":")):
             if (m := score_matrix(select(rows, method=ref))) is not None:
                 ax.axvline(estimate(m, "iqm", reps, seed)[0], color="k", linestyle=style, lw=1, label=ref.replace("-", " "))
@@ -392,9 +407,9 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
     if errs:
         fig, axes = plt.subplots(1, 3, figsize=(10, 3))
         for ax, task in zip(axes, ("AP", "FP", "IP")):
-            names = [o for o in OBJECTIVES if task in errs.get(o, {})]
+            names = [o for o in objective_order(set(errs) - set(REFERENCES)) if task in errs.get(o, {})]
             m, lo, hi = (np.array([errs[o][task][i] for o in names]) for i in range(3))
-            ax.bar(names, m, yerr=np.array([m - lo, hi - m]), color="tab:orange")
+            ax.bar(names, m, yerr=np.array([m - lo, hi - m]), color=[objective_colour(n) for n in names])
             for ref, style in zip(REFERENCES, ("--", ":")):
                 if task in errs.get(ref, {}):
                     ax.axhline(errs[ref][task][0], color="k", linestyle=style, label=ref)

@@ -28,8 +28,28 @@ import tyro
 
 from common import DOMAINS
 
-PRETRAIN = {"c-gpt": "pasta_cgpt.py", "c-bert": "pasta_cbert.py", "c-mtm": "pasta_cmtm.py", "c-smart": "pasta_csmart.py",
-            "mtm": "pasta_mtm.py", "smart": "pasta_smart.py"}
+PAPER_OBJECTIVES = ("c-gpt", "c-bert", "c-mtm", "c-smart", "mtm", "smart")
+
+
+def pretraining_scripts(folder: str) -> dict:
+    """{objective: (script file, tokenization)} of every pasta_*.py in `folder` that states `OBJECTIVE, TOKENIZATION, ...` at its
+    top (read, not imported): a copied script under a new objective name is a new objective of the study. The paper's six first."""
+    import ast
+
+    found = {}
+    for path in sorted(glob.glob(os.path.join(folder, "pasta_*.py"))):
+        for node in ast.parse(open(path).read()).body:
+            names = [getattr(t, "id", None) for t in node.targets[0].elts] if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple) else []
+            if names[:2] == ["OBJECTIVE", "TOKENIZATION"]:
+                objective, tokenization = ast.literal_eval(node.value)[:2]
+                if objective in found:
+                    raise SystemExit(f"error: {os.path.basename(path)} and {found[objective][0]} both pre-train objective {objective!r}")
+                found[objective] = (os.path.basename(path), tokenization)
+    rank = {o: i for i, o in enumerate(PAPER_OBJECTIVES)}
+    return {o: found[o] for o in sorted(found, key=lambda o: (rank.get(o, len(rank)), o))}
+
+
+PRETRAIN = {objective: name for objective, (name, _) in pretraining_scripts(os.path.dirname(os.path.abspath(__file__))).items()}
 
 
 @dataclass
@@ -57,7 +77,8 @@ class Args:
     report_dir: str = "report"
     """where the report goes"""
     objectives: str = "all"
-    """pre-training objectives to include (comma-separated: c-gpt, c-bert, c-mtm, c-smart, mtm, smart), or all"""
+    """pre-training objectives to include, comma-separated (the paper's c-gpt, c-bert, c-mtm, c-smart, mtm, smart, or the OBJECTIVE of any other
+    pasta_*.py beside study.py), or all"""
     tasks: str = "pretrain,zeroshot,bc,td3bc,budget,bc-budget,recipe"
     """parts of the study to include (the report always runs last); budget: one longer C-GPT and C-BERT run each, its kept
     checkpoints evaluated zero-shot (validation CE and FP / IP error against pre-training steps); bc-budget: one longer BC run of

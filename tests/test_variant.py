@@ -35,3 +35,30 @@ def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data,
         assert z["objective"] == bc["objective"] == name
         out[name] = (z["results"], bc["held_out_curves"], bc["held_out_mse_own_actions"], [s["score"] for s in bc["scores"]])
     assert out["my-gpt"] == out["c-gpt"]  # the same numbers: the copy is run causally, as it was pre-trained
+    # the report takes its objectives from the runs: the copy has its row in the zero-shot table and its bar in Figure 2b
+    proc = run_script("report.py", "--runs", str(tmp_path), "--out", str(tmp_path / "report"), "--reps", "100", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    md = (tmp_path / "report" / "tables.md").read_text()
+    zeroshot = md.split("## Figure 2b")[1].split("## ")[0]
+    assert "| c-gpt |" in zeroshot and "| my-gpt |" in zeroshot and zeroshot.index("| c-gpt |") < zeroshot.index("| my-gpt |")
+    assert (tmp_path / "report" / "fig2b_zeroshot.png").exists()
+
+
+def test_the_study_plans_a_copied_script(tmp_path):
+    copy = os.path.join(ROOT, "pasta_zz_test_variant.py")  # beside study.py, where a user puts a copy; removed after
+    source = open(os.path.join(ROOT, "pasta_cgpt.py")).read()
+    try:
+        with open(copy, "w") as f:
+            f.write(source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "zz-gpt",'))
+        proc = run_script("study.py", "--dry-run", "--objectives", "zz-gpt", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        for step in ("pretrain zz-gpt on all", "zero-shot zz-gpt (all)", "downstream_bc hopper: zz-gpt (all, full)"):
+            assert step in proc.stdout, proc.stdout
+        assert "pasta_zz_test_variant.py --domains all" in proc.stdout
+        shutil.copy(copy, copy.replace("zz_test_variant", "zz_test_variant2"))  # two scripts, one objective: a clear error
+        proc = run_script("study.py", "--dry-run", "--objectives", "zz-gpt", cwd=tmp_path)
+        assert proc.returncode != 0 and "both pre-train objective 'zz-gpt'" in proc.stderr
+    finally:
+        for path in (copy, copy.replace("zz_test_variant", "zz_test_variant2")):
+            if os.path.exists(path):
+                os.remove(path)
