@@ -632,6 +632,7 @@ if __name__ == "__main__":
           f"{np.mean(list(own.values())):.4f} with the policy's own")
     out = {"args": asdict(args), "algorithm": "td3bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune, "critic_input": args.critic_input,
            "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
+           "attention": ckpt["attention"] if ckpt else None,
            "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
            "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "held_out_curves": curves,
            "held_out_mse_own_actions": own, "iqm": table, "command": " ".join(sys.argv)}

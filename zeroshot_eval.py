@@ -210,7 +210,7 @@ if __name__ == "__main__":
               f"{m['mse_mu_law']['mean']:<12.5f}{m['accuracy']['mean']:<10.3f}{r['dataset_mean']['mse']['mean']:<10.4f}{r['copy_previous']['mse']['mean']:<10.4f}")
     os.makedirs(run_dir, exist_ok=True)
     out = {"args": asdict(args), "checkpoint": os.path.abspath(args.checkpoint), "step": ckpt["step"], "objective": ckpt["objective"],
-           "tokenization": ckpt["tokenization"], "pretrain_domains": list(ckpt["domains"]), "results": results, "command": " ".join(sys.argv)}
+           "tokenization": ckpt["tokenization"], "attention": ckpt["attention"], "pretrain_domains": list(ckpt["domains"]), "results": results, "command": " ".join(sys.argv)}
     with open(os.path.join(run_dir, "zeroshot.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)
     os.replace(os.path.join(run_dir, "zeroshot.json.tmp"), os.path.join(run_dir, "zeroshot.json"))
