@@ -78,6 +78,11 @@ class Args:
     """where the datasets go (the shipped demo dataset lives in data/demo and is never the default)"""
     overwrite: bool = False
     """replace existing datasets"""
+    save_model: bool = False
+    """also keep each agent's final actor beside the dataset (`<output-dir>/<domain>.actors.npz`), to roll it out or render it later"""
+    capture_video: bool = False
+    """render one deterministic episode of the best agent per domain to videos/<run_name>/<domain>_expert.mp4 (and wandb); on the CPU about 0.1 s
+    per 240 x 320 frame, up to 2 minutes per 1000-step episode"""
     wandb_mode: str = "offline"
     """wandb mode: online, offline or disabled"""
     wandb_project: str = "pasta"
@@ -124,6 +129,36 @@ def check_args(args: Args) -> list:
     return domains
 
 
+def renderer_check():
+    """Start MuJoCo's renderer once (headless: EGL unless MUJOCO_GL says otherwise); a clear error where none can start."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+
+        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 240, 320).close()
+    except Exception as e:  # noqa: BLE001 - whatever the GL back-end raised
+        raise SystemExit(f"error: --capture-video cannot start MuJoCo's renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
+                         "on Debian/Ubuntu install EGL with `apt-get install libegl1 libgl1-mesa-dri`, or set MUJOCO_GL=osmesa (libosmesa6)")
+
+
+def render_video(mj_model, trajectory, path: str, fps: float, height: int = 240, width: int = 320):
+    """(T, H, W, 3) uint8 frames of a recorded trajectory [(q, qd)] from the model's tracking camera, written to `path` (mp4)."""
+    import imageio
+    import mujoco
+
+    renderer, data = mujoco.Renderer(mj_model, height, width), mujoco.MjData(mj_model)
+    frames = []
+    for q, qd in tqdm(trajectory, desc=f"rendering {os.path.basename(path)}", leave=False):
+        data.qpos, data.qvel = q, qd
+        mujoco.mj_forward(mj_model, data)
+        renderer.update_scene(data, camera=0 if mj_model.ncam else -1)
+        frames.append(renderer.render().copy())
+    renderer.close()
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=8)
+    return np.stack(frames)
+
+
 def select_latest(episode_ends, episode_lengths, total_transitions: int, keep_fraction: float):
     """Indices of the latest complete episodes that together cover `keep_fraction` of all transitions.
 
@@ -163,6 +198,8 @@ if __name__ == "__main__":
     from brax import envs
     from tqdm import tqdm
 
+    if args.capture_video:  # before anything is written: a clear error where no renderer can start
+        renderer_check()
     run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, run_name)
     os.makedirs(run_dir, exist_ok=True)
@@ -439,6 +476,32 @@ if __name__ == "__main__":
         with open(tmp, "wb") as f:  # write then rename: an interrupted run leaves no half-written dataset
             np.savez_compressed(f, metadata=np.array(json.dumps(metadata)), **data)
         os.replace(tmp, path)
+        if args.save_model:  # every agent's actor (leading axis: the agent), its architecture and the dataset it made
+            import flax
+
+            leaves = flax.traverse_util.flatten_dict(flax.core.unfreeze(learner["actor"]), sep="/")
+            info = {"domain": domain, "backend": backend, "hidden_size": args.hidden_size, "obs_dim": K, "act_dim": L, "seeds": metadata["seeds"],
+                    "expert_return_per_agent": metadata["expert_return_per_agent"], "action": "tanh(mean) of the first Dense output"}
+            with open(os.path.join(args.output_dir, f"{domain}.actors.npz.tmp"), "wb") as f:
+                np.savez(f, info=np.array(json.dumps(info)), **{k: np.asarray(v) for k, v in leaves.items()})
+            os.replace(os.path.join(args.output_dir, f"{domain}.actors.npz.tmp"), os.path.join(args.output_dir, f"{domain}.actors.npz"))
+        if args.capture_video:  # the best agent's deterministic policy, one episode from a fixed start
+            best = int(np.argmax(expert_per_agent))
+            single = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, backend=backend)
+            reset_one, step_one = jax.jit(single.reset), jax.jit(single.step)
+            act_one = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]))
+            params, state, trajectory, ret = jax.tree.map(lambda x: x[best], learner["actor"]), reset_one(jax.random.PRNGKey(args.seed + 20_000)), [], 0.0
+            while len(trajectory) < args.episode_length:
+                trajectory.append((np.asarray(state.pipeline_state.q), np.asarray(state.pipeline_state.qd)))
+                state = step_one(state, act_one(params, state.obs))
+                ret += float(state.reward)
+                if float(state.done):
+                    break
+            path, t0 = os.path.join("videos", run_name, f"{domain}_expert.mp4"), time.time()
+            frames = render_video(single.sys.mj_model, trajectory, path, fps=1.0 / float(single.dt))
+            print(f"-> {path}: agent {best}, return {ret:.0f} over {len(frames)} steps, rendered in {time.time() - t0:.0f} s")
+            if args.wandb_mode != "disabled":
+                wandb.log({f"videos/{domain}_expert": wandb.Video(path, format="mp4")})
         summary[domain] = {k: metadata[k] for k in ("num_transitions", "num_episodes", "dataset_mean_return", "expert_return", "zero_action_return",
                                                     "random_return", "wall_time_s")}
         wandb.summary.update({f"{domain}/{k}": v for k, v in summary[domain].items()})

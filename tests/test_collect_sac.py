@@ -10,6 +10,8 @@ import time
 import numpy as np
 import pytest
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # --capture-video, headless
+
 from collect_sac import clearly_above, select_latest, split_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -56,9 +58,24 @@ TINY = ["--domains", "hopper", "--backend", "positional", "--num-agents", "2", "
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("sac")
-    proc = run_script(*TINY, "--output-dir", str(out), cwd=str(out))
+    proc = run_script(*TINY, "--output-dir", str(out), "--save-model", "--capture-video", cwd=str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc
+
+
+def test_the_expert_is_kept_and_rendered(tiny_dataset):
+    """--save-model keeps each agent's actor beside the dataset; --capture-video renders the best agent's deterministic episode."""
+    import imageio
+
+    out, proc = tiny_dataset
+    with np.load(out / "hopper.actors.npz") as f:
+        info = json.loads(str(f["info"]))
+        kernels = {k: f[k].shape for k in f.files if k.endswith("kernel")}
+    assert info["obs_dim"] == 11 and info["act_dim"] == 3 and len(info["seeds"]) == 2
+    assert sorted(kernels.values()) == sorted([(2, 11, 256), (2, 256, 256), (2, 256, 3), (2, 256, 3)])  # 2 agents: two hidden layers, mean, log std
+    (video,) = (out / "videos").glob("*/hopper_expert.mp4")
+    frames = imageio.mimread(str(video))
+    assert 0 < len(frames) <= 100 and frames[0].shape == (240, 320, 3) and f"{len(frames)} steps" in proc.stdout
 
 
 def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
