@@ -76,14 +76,16 @@ class Args:
     """where every step writes its run folder (each script's --runs-dir); the demo study's small outputs are kept in the repository"""
     report_dir: str = "report"
     """where the report goes"""
-    objectives: str = "all"
+    objectives: str = "c-gpt,c-bert,mtm"
     """pre-training objectives to include, comma-separated (the paper's c-gpt, c-bert, c-mtm, c-smart, mtm, smart, or the OBJECTIVE of any other
-    pasta_*.py beside study.py), or all"""
-    tasks: str = "pretrain,zeroshot,bc,td3bc,budget,bc-budget,recipe"
-    """parts of the study to include (the report always runs last); budget: one longer C-GPT and C-BERT run each, its kept
-    checkpoints evaluated zero-shot (validation CE and FP / IP error against pre-training steps); bc-budget: one longer BC run of
-    each fine-tuning mode of the multi-domain C-BERT and of no pre-training, one seed (where each one's held-out error flattens); recipe: BC
-    of the fully fine-tuned multi-domain C-BERT under each fine-tuning recipe at equal steps (the choice of the study's recipe)"""
+    pasta_*.py beside study.py), or all (default: the three the study fine-tunes: component level causal and bidirectional, modality level)"""
+    tasks: str = "pretrain,zeroshot,bc,td3bc,bc-budget,recipe"
+    """parts of the study to include (the report always runs last). bc: C-BERT fully fine-tuned, last-layer and probed, no pre-training,
+    every other objective fully fine-tuned, the raw MLP; td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training,
+    one seed at twice the study's BC steps (is the study's budget flat?); recipe: the fully fine-tuned C-BERT under each fine-tuning recipe at
+    equal steps (the choice of the study's recipe). Not by default: budget (one longer C-GPT and C-BERT pre-training each, its kept checkpoints
+    evaluated zero-shot), single-domain (C-BERT pre-trained on each downstream domain alone, fully fine-tuned: Table 2), controls (a probe
+    on C-BERT's architecture with random weights)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
     launcher: str = "local"
@@ -120,36 +122,37 @@ RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's const
     "cosine-dropout": STANDARD_RECIPE + ["--dropout", "0.1"],
 }
 
+BC_RECIPE = RECIPES["cosine"]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
+BC_STEPS = 3000  # the demo study's BC steps (batch 64) for a transformer that trains; bc-budget checks them against twice as many
+
 BUDGETS = {
     "demo": {"pretrain": ["--epochs", "4"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
              "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
                  "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000"],
-                 "bc probe": ["--num-steps", "5000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "250",
-                              "--val-samples", "512"],
-                 "bc trained": ["--num-steps", "400", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "2", "--val-interval", "50",
-                                "--val-samples", "512"],
+                 "bc probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16", "--val-interval", "1000",
+                              "--val-samples", "512", "--save-model", *BC_RECIPE],
+                 "bc trained": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
+                                str(BC_STEPS // 30), "--val-samples", "512", "--save-model", *BC_RECIPE],
                  "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "8"],
                  "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
-             "bc-budget": {"probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "1", "--num-eval-envs", "8", "--no-sensor-failure",
-                                     "--no-dynamics-change", "--val-interval", "500", "--val-samples", "512"],
-                           "trained": ["--num-steps", "3000", "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "8", "--no-sensor-failure",
-                                       "--no-dynamics-change", "--val-interval", "100", "--val-samples", "512"]},
+             "bc-budget": ["--num-steps", str(2 * BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--no-sensor-failure",
+                           "--no-dynamics-change", "--val-interval", str(BC_STEPS // 15), "--val-samples", "512", *BC_RECIPE],
              "recipe": (["--num-steps", "1500", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "8", "--no-sensor-failure", "--no-dynamics-change",
                          "--val-interval", "100", "--val-samples", "512"], RECIPES)},
     "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"], "zeroshot": ["--num-samples", "2048"],
               "budget": (100000, 10000),
               "downstream": {f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
                              for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")},
-              "bc-budget": {p: ["--num-steps", "160000", "--batch-size", "1024", "--seeds", "1", "--num-eval-envs", "256", "--no-sensor-failure",
-                                "--no-dynamics-change", "--val-interval", "2000"] for p in ("probe", "trained")},  # twice the paper's BC steps
+              "bc-budget": ["--num-steps", "160000", "--batch-size", "1024", "--seeds", "1", "--num-eval-envs", "256", "--no-sensor-failure",
+                            "--no-dynamics-change", "--val-interval", "2000"],  # twice the paper's BC steps
               "recipe": None},  # None: not run (the paper's BC recipe is given)
     "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
                            "--wandb-mode", "disabled"],
               "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2),
               "downstream": {f"{s} {p}": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "2", "--episode-length", "20",
                                           "--wandb-mode", "disabled"] for s in ("bc", "td3bc") for p in ("mlp", "probe", "trained")},
-              "bc-budget": {p: ["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
-                                "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"] for p in ("probe", "trained")},
+              "bc-budget": ["--num-steps", "10", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
+                            "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"],
               "recipe": (["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
                           "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"], {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")})},
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
@@ -207,7 +210,7 @@ def plan(args: Args):
     tasks = set(args.tasks.split(","))
     steps, checkpoints = [], {}
     pretrains = [(obj, "all", f"study-{obj}-multi") for obj in objectives] + [("c-bert", d, f"study-c-bert-{d}") for d in domains
-                                                                               if "c-bert" in objectives]
+                                                                               if "c-bert" in objectives and "single-domain" in tasks]
     for obj, dom, exp in pretrains:
         run = find_run(args.runs_dir, exp)
         state = pretrain_state(run)
@@ -242,8 +245,8 @@ def plan(args: Args):
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
         jobs += [("downstream_bc.py", "c-bert", d, "full", "none"), ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
-                 ("downstream_bc.py", None, None, "full", "mlp")]  # Table 2, Figure 3b
-        jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")]  # the representation control: a probe on random weights
+                 ("downstream_bc.py", None, None, "full", "mlp")]  # Table 2 (with --tasks single-domain), Figure 3b
+        jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []  # the representation control
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
@@ -257,11 +260,11 @@ def plan(args: Args):
                 cmd += ["--checkpoint", checkpoints[(obj, dom)]]
             steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", *downstream_step(args.runs_dir, exp, cmd),
                           [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
-    for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # longer BC, one seed: where held-out error flattens
-        for ft, baseline in (("probe", "none"), ("last-layer", "none"), ("full", "none"), ("full", "scratch")):
+    for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # twice the BC steps, one seed: is the budget flat?
+        for ft, baseline in (("full", "none"), ("full", "scratch")):
             exp = f"study-bc-budget-{'c-bert-' + ft if baseline == 'none' else baseline}"
             cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
-                   "--finetune", ft, "--baseline", baseline, *b["bc-budget"]["probe" if ft == "probe" else "trained"], "--checkpoint", checkpoints[("c-bert", "all")]]
+                   "--finetune", ft, "--baseline", baseline, *b["bc-budget"], "--checkpoint", checkpoints[("c-bert", "all")]]
             steps.append((f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", *downstream_step(args.runs_dir, exp, cmd),
                           ["pretrain c-bert on all"]))
     for d in domains if ("c-bert", "all") in checkpoints and "recipe" in tasks and b["recipe"] else []:  # the fine-tuning recipes at equal steps
@@ -460,8 +463,9 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    if unknown := [t for t in args.tasks.split(",") if t not in ("pretrain", "zeroshot", "bc", "td3bc", "budget", "bc-budget", "recipe")]:
-        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: pretrain, zeroshot, bc, td3bc, budget, bc-budget, recipe")
+    valid = ("pretrain", "zeroshot", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
+    if unknown := [t for t in args.tasks.split(",") if t not in valid]:
+        raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
         raise SystemExit(f"error: --slurm-extra takes KEY=VALUE, got {bad[0]!r}")
     steps = plan(args)

@@ -211,7 +211,8 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     regular = sensor_scores(rng)
     curve = [[k, 0.5, 0.4 / (1 + k / 100)] for k in range(50, 1001, 50)]  # still falling
     flat = [[k, 0.5, 0.2 + 0.01 / k] for k in range(50, 1001, 50)]  # flat over its second half
-    write_run(runs, "a", "bc", "hopper", scores=regular, exp_name="study-bc-c-bert-all-full")
+    half = [[k, 0.5, 0.4 / (1 + k / 100)] for k in range(50, 501, 50)]  # the study's run of the same policy, half the steps
+    write_run(runs, "a", "bc", "hopper", scores=regular, exp_name="study-bc-c-bert-all-full", extra={"held_out_curves": {"1": half}})
     write_run(runs, "b", "bc", "hopper", baseline="mlp", scores=sensor_scores(rng), exp_name="study-bc-mlp")
     mlp = json.load(open(runs / "b" / "scores.json"))
     json.dump(mlp | {"scores": [r | {"held_out_mse": 0.08} for r in mlp["scores"]], "held_out_curves": {str(k): [[10, 0.1, 0.08], [20, 0.1, 0.08]] for k in (1, 2, 3)}},
@@ -229,8 +230,10 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     assert report.cell(alone, ("c-bert", "full")) in il and "5.000" not in md.split("## Downstream budget")[0]  # the budget run's 5.0 is in no other table
     budget = {c[1]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Downstream budget") if line.startswith("| hopper"))}
     mid, end = np.mean([0.4 / (1 + k / 100) for k in (450, 500)]), np.mean([0.4 / (1 + k / 100) for k in (950, 1000)])
-    assert budget["c-bert full"][2:] == ["1000", f"{mid:.4f}", f"{end:.4f}", f"{100 * (mid - end) / mid:.1f}%", "no", "5.000"]  # the last doubling
-    assert budget["c-bert probe"][6:] == ["yes", "0.250"]
+    h, e = 0.4 / 6, 0.4 / 11  # the study's final error at 500 steps, this run's at 1000
+    assert budget["c-bert full"][2:] == ["1000", f"{mid:.4f}", f"{end:.4f}", f"{100 * (mid - end) / mid:.1f}%", "no",  # within the run
+                                         f"{h:.4f}", f"{100 * (h - e) / h:.1f}%", "no", "5.000"]  # against the study's budget
+    assert budget["c-bert probe"][6:] == ["yes", "—", "—", "—", "0.250"]  # no study run of the probe at half the steps
     assert budget["mlp (the study's BC runs, mean of 3 seeds)"][3:7] == ["0.0800", "0.0800", "0.0%", "yes"]
     assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"
 

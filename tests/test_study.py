@@ -20,13 +20,17 @@ def fake_pretrain(runs, exp, step, total):
 
 def test_dry_run_lists_and_skips(tmp_path):
     runs = tmp_path / "runs"
-    args = study.Args(runs_dir=str(runs), domains="hopper")
+    args = study.Args(runs_dir=str(runs), domains="hopper", objectives="all", tasks="pretrain,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
     steps = study.plan(args)
     names = [n for n, _, _, _ in steps]
-    # 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
+    # every task: 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
     # TD3-BC), the report, the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint,
-    # the downstream budget: one longer BC run of each C-BERT fine-tuning mode and of no pre-training, and the four fine-tuning recipes
-    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 4 + 4 and names[-1] == "report"
+    # the downstream budget: C-BERT full and no pre-training at twice the BC steps, and the four fine-tuning recipes
+    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 2 + 4 and names[-1] == "report"
+    default = [n for n, _, _, _ in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
+    # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot; BC of C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM
+    # full, the raw MLP; the MLP's TD3-BC; the two budget checks; the four recipes; the report
+    assert len(default) == 3 + 3 + 7 + 1 + 2 + 4 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
     assert all(c[c.index("--runs-dir") + 1] == str(runs) for n, c, _, _ in steps if n != "report")  # every step writes where the study looks
     budget = {n: (c, needs) for n, c, _, needs in steps if "budget" in n}
     assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
@@ -55,7 +59,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert {n: c for n, c, _, _ in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "48 steps, 3 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "21 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -69,13 +73,15 @@ def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, t
             tokens[d] = f["observations"].size + f["actions"].size  # one token per component
     expected = 2.0 * sum(tokens.values()) / tokens["hopper"]
     assert abs(study.matched_epochs(str(synthetic_data), "hopper", 2.0) - expected) < 0.01
-    steps = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper"))}
+    steps = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper",
+                                                         tasks="pretrain,single-domain"))}
     single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
     assert multi[multi.index("--epochs") + 1] == "4" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 4.0)
 
 
 def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
-    steps = {n: needs for n, _, _, needs in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper"))}
+    steps = {n: needs for n, _, _, needs in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper",
+                                                                  tasks="pretrain,zeroshot,bc,td3bc,single-domain,controls"))}
     assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
     assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
     assert steps["downstream_bc hopper: random"] == ["pretrain c-bert on all"]  # the random-feature probe uses the architecture
@@ -155,19 +161,22 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     def flag(cmd, name):
         return cmd[cmd.index(name) + 1]
 
-    demo = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper"))}
+    demo = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls"))}
     mlp, probe, full = demo["downstream_bc hopper: mlp"], demo["downstream_bc hopper: c-bert (all, probe)"], demo["downstream_bc hopper: c-bert (all, full)"]
-    assert flag(mlp, "--seeds") == "20" and flag(probe, "--num-steps") == "5000" and flag(full, "--num-steps") == "400"
-    assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "5000"  # the random-feature probe trains like a probe
+    assert flag(mlp, "--seeds") == "20" and flag(probe, "--num-steps") == "20000" and flag(full, "--num-steps") == str(study.BC_STEPS)
+    assert flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full  # all 16 settings
+    assert full[-len(study.BC_RECIPE) - 2:-2] == study.BC_RECIPE and "--lr-schedule" not in mlp  # one recipe for the transformers; the MLP keeps its own
+    assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "20000"  # the random-feature probe trains like a probe
     assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo  # not at demo scale
     paper = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
     assert flag(paper["downstream_td3bc hopper: c-bert (all, full)"], "--num-steps") == "140000"
     assert flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000" and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
-    # the downstream budget: one seed, longer than the study's own BC runs, the standard task only
-    long_full, long_probe = demo["downstream_bc hopper budget: c-bert (all, full)"], demo["downstream_bc hopper budget: c-bert (all, probe)"]
-    assert flag(long_full, "--num-steps") == "3000" and flag(long_probe, "--num-steps") == "20000" and flag(long_full, "--seeds") == "1"
+    # the downstream budget check: one seed at twice the study's BC steps, the standard task only, C-BERT full and no pre-training
+    long_full = demo["downstream_bc hopper budget: c-bert (all, full)"]
+    assert flag(long_full, "--num-steps") == str(2 * study.BC_STEPS) and flag(long_full, "--seeds") == "1"
     assert "--no-sensor-failure" in long_full and flag(demo["downstream_bc hopper budget: scratch"], "--baseline") == "scratch"
-    assert flag(paper["downstream_bc hopper budget: c-bert (all, last-layer)"], "--num-steps") == "160000"
+    assert not [n for n in demo if n.startswith("downstream_bc hopper budget: c-bert (all, probe")]
+    assert flag(paper["downstream_bc hopper budget: c-bert (all, full)"], "--num-steps") == "160000"
     assert not [n for n in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc")) if "budget" in n[0]]
 
 
