@@ -1,6 +1,6 @@
 """PASTA's shared core: the domains, the component-level tokenizer and the transformer.
 
-Only what a checkpoint needs to be rebuilt lives here (DESIGN.md); data loading, Brax, objectives and
+Only what a checkpoint needs to be rebuilt lives here (README, "Layout"; docs/pretraining.md); data loading, Brax, objectives and
 evaluation are written out in each script.
 
 Vocabulary layout for a tokenizer with `num_bins` value bins (1024 by default):

@@ -58,6 +58,8 @@ class Args:
     bc_budget: str = "study-bc-budget-"
     """runs whose --exp-name starts with this are downstream budget curves (study.py's bc-budget task): their held-out curves
     go to bc_budget.png and its table, their scores to no other table or figure"""
+    paper: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "paper_results.csv")
+    """the paper's Table 1 and Table 2 as data (means and the paper's +- intervals), printed beside ours; empty: left out"""
     recipe: str = "study-recipe-"
     """runs whose --exp-name starts with this compare fine-tuning recipes (study.py's recipe task): they go to bc_recipes.png
     and its table, their scores to no other table or figure"""
@@ -161,11 +163,27 @@ def cell(est, label=None):
     return "—" if est is None else f"{est[0]:.3f} [{est[1]:.3f}, {est[2]:.3f}]" + (f" ({', '.join(map(str, label))})" if label else "")
 
 
-def tables(rows, reps, seed):
-    """Markdown of Tables 1 and 2 (means with 95% CIs; '—' where no run exists)."""
+PAPER_TASKS = {"IL": "IL", "Off-RL": "offline_rl", "Sensor failure": "sensor_failure", "Dynamics change": "dynamics_change"}
+
+
+def paper_results(path):
+    """{(table, domain, task, column): 'mean ± ci'} of the paper's Table 1 and Table 2 (docs/paper_results.csv), or {} without a file."""
+    import csv
+
+    if not path or not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {(r["table"], r["domain"], r["task"], r["column"]): f"{float(r['mean']):.3f} ± {float(r['ci']):.3f}" for r in csv.DictReader(f)}
+
+
+def tables(rows, reps, seed, paper=None):
+    """Markdown of Tables 1 and 2 (means with 95% CIs; '—' where no run exists), the paper's numbers beside them."""
+    paper = paper or {}
     lines = ["## Table 1: raw-observation MLP vs modality-level vs component-level tokenisation", "",
-             "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper, named after it.", "",
-             "| Domain | Task | RL policy from raw obs | Modality-level | Component-level |", "| --- | --- | --- | --- | --- |"]
+             "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper, named after it. "
+             "The paper's: its Table 1 (10 x 256 models, 5 seeds x 256 rollouts), mean ± its interval.", "",
+             "| Domain | Task | RL policy from raw obs | Modality-level | Component-level | Paper: raw obs / modality / component |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for domain in DOMAINS:
         for task, (algorithm, kind) in TASKS.items():
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
@@ -174,8 +192,14 @@ def tables(rows, reps, seed):
             multi = select(sel, method="pretrained", multi_domain=True)  # the paper's Table 1: models pre-trained on all domains
             mod = best(select(multi, tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
             comp = best(select(multi, tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
-            lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} |")
+            ref = " / ".join(paper.get(("table1", domain, PAPER_TASKS[task], c), "—") for c in ("mlp_raw_obs", "modality_level", "component_level"))
+            lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} | {ref} |")
     lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
+              "The paper's Table 2 averages the four domains: "
+              + "; ".join(f"{task}: multi-domain {paper.get(('table2', 'all', PAPER_TASKS[task], 'multi_domain_pretraining'), '—')}, single-domain "
+                          f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'single_domain_pretraining'), '—')}, raw obs "
+                          f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'mlp_raw_obs'), '—')}, no pre-training "
+                          f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'no_pretraining'), '—')}" for task in ("Sensor failure", "Dynamics change")) + ".", "",
               "| Domain | Task | Multi-domain | Single-domain | RL policy from raw obs | No pre-training |", "| --- | --- | --- | --- | --- | --- |"]
     for domain in DOMAINS:
         for task in ("Sensor failure", "Dynamics change"):
@@ -567,7 +591,7 @@ if __name__ == "__main__":
             else "study" for r in rows]
     budget_rows, recipe_rows, rows = ([r for r, k in zip(rows, kind) if k == want] for want in ("budget", "recipe", "study"))
     os.makedirs(args.out, exist_ok=True)
-    md = (tables(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
+    md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
           + recipe_table(recipe_rows, args.reps, args.seed))
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)

@@ -55,7 +55,12 @@ def test_cells_equal_rliable_on_the_same_arrays(tmp_path):
     cells = [c.strip() for c in line.split("|")[1:-1]]
     assert cells[3] == "—"  # no modality-level run: missing, not filled in
     assert cells[2] != "—"  # the MLP baseline is there
-    assert all(c.count("—") == 3 for c in section(md, "Table 1") if c.startswith("| ant | IL"))  # nothing at all for ant
+    assert all(c.count("—") == 6 for c in section(md, "Table 1") if c.startswith("| ant | IL"))  # nothing at all for ant, no paper file given
+    # the paper's numbers beside ours, from the repository's copy of its Table 1 and Table 2
+    with_paper = report.tables(rows, 500, 7, report.paper_results(report.Args().paper))
+    line = next(line for line in with_paper.splitlines() if line.startswith("| hopper | IL"))
+    assert line.endswith("| 0.898 ± 0.022 / 0.847 ± 0.019 / 1.078 ± 0.021 |")  # hopper IL: raw obs / modality / component
+    assert "Sensor failure: multi-domain 0.690 ± 0.010, single-domain 0.660 ± 0.010, raw obs 0.410 ± 0.020, no pre-training 0.550 ± 0.010" in with_paper
 
 
 def test_best_of_objectives_and_missing_table2(tmp_path):
@@ -70,7 +75,7 @@ def test_best_of_objectives_and_missing_table2(tmp_path):
     line = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure [11]"))
     high_matrix = report.score_matrix(report.select(rows, objective="smart", task="sensor_failure"))
     assert report.cell(report.estimate(high_matrix, "mean", 300, 0), ("smart", "full")) in line  # the best group, named
-    assert line.split("|")[-2].strip() == "—"  # the single-domain C-BERT is not Table 1's component level (multi-domain models only)
+    assert line.split("|")[-3].strip() == "—"  # the single-domain C-BERT is not Table 1's component level (multi-domain models only)
     t2 = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure |"))
     cells = [c.strip() for c in t2.split("|")[1:-1]]
     assert cells[2] == "—" and cells[3] != "—" and cells[4] == "—" and cells[5] == "—"  # only single-domain exists
