@@ -12,16 +12,15 @@ independent steps run at the same time.
     python study.py --launcher submitit --slurm-partition gpu --scale paper --data-dir data/paper
 """
 
-import fcntl
 import glob
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import tyro
@@ -201,9 +200,20 @@ def pretrain_state(run_dir):
     return "done" if lines and json.loads(lines[-1])["step"] >= total else "partial"
 
 
+class Step(NamedTuple):
+    """One step of the study: its `name` (its id: `needs` and the launchers' records refer to it), the command line, its state
+    ('done', 'partial', 'todo' or 'always'), the names of the steps it needs done first, and its `stage` (pretrain, zeroshot,
+    downstream or report: which resources a job of it gets)."""
+
+    name: str
+    command: list
+    state: str
+    needs: list
+    stage: str
+
+
 def plan(args: Args):
-    """Every step as (name, command, state, needs): commands that need a checkpoint name it by its run folder,
-    `needs` lists the names of the steps that must be done first."""
+    """Every step of the study, in order (`Step`); commands that need a checkpoint name it by its run folder."""
     b = BUDGETS[args.scale]
     domains = [d for d in args.domains.split(",") if d]
     objectives = list(PRETRAIN) if args.objectives == "all" else [o for o in args.objectives.split(",") if o]
@@ -220,7 +230,7 @@ def plan(args: Args):
         if state == "partial":
             cmd += ["--resume", os.path.join(run, "checkpoint.pt")]
         if "pretrain" in tasks or state == "done":
-            steps.append((f"pretrain {obj} on {dom}", cmd, state, []))
+            steps.append(Step(f"pretrain {obj} on {dom}", cmd, state, [], "pretrain"))
             checkpoints[(obj, dom)] = os.path.join(run, "checkpoint.pt") if run else f"<{exp} checkpoint>"
     total, every = b["budget"]
     for obj in [o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks]:  # one longer run, its checkpoints kept
@@ -229,18 +239,19 @@ def plan(args: Args):
         state = pretrain_state(run)
         cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["pretrain"],
                "--steps", str(total), "--save-interval", str(every), "--keep-checkpoints", "--eval-interval", str(math.gcd(100, every))]  # val CE at each kept step
-        steps.append((f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, []))
+        steps.append(Step(f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, [], "pretrain"))
         for k in [*range(every, total, every), total]:
             zexp = f"study-budget-zeroshot-{obj}-{k}"
-            steps.append((f"zero-shot {obj} budget step {k}", [sys.executable, script("zeroshot_eval.py"), "--checkpoint",
+            steps.append(Step(f"zero-shot {obj} budget step {k}", [sys.executable, script("zeroshot_eval.py"), "--checkpoint",
                           os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>", "--exp-name", zexp, "--runs-dir", args.runs_dir,
                           *b["zeroshot"]],
-                          output_state(args.runs_dir, zexp, "zeroshot.json"), [f"pretrain {obj} budget"]))
+                              output_state(args.runs_dir, zexp, "zeroshot.json"), [f"pretrain {obj} budget"], "zeroshot"))
     for (obj, dom), ckpt in checkpoints.items():
         exp = f"study-zeroshot-{obj}-{dom}"
         if "zeroshot" in tasks:
-            steps.append((f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["zeroshot"]],
-                          output_state(args.runs_dir, exp, "zeroshot.json"), [f"pretrain {obj} on {dom}"]))
+            steps.append(Step(f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, "--runs-dir",
+                                                            args.runs_dir, *b["zeroshot"]],
+                              output_state(args.runs_dir, exp, "zeroshot.json"), [f"pretrain {obj} on {dom}"], "zeroshot"))
     for d in domains:
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
@@ -258,180 +269,32 @@ def plan(args: Args):
                    "--baseline", baseline, *budget]
             if baseline != "mlp":
                 cmd += ["--checkpoint", checkpoints[(obj, dom)]]
-            steps.append((f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", *downstream_step(args.runs_dir, exp, cmd),
-                          [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]))
+            steps.append(Step(f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", *downstream_step(args.runs_dir, exp, cmd),
+                              [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"], "downstream"))
     for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # twice the BC steps, one seed: is the budget flat?
         for ft, baseline in (("full", "none"), ("full", "scratch")):
             exp = f"study-bc-budget-{'c-bert-' + ft if baseline == 'none' else baseline}"
             cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
                    "--finetune", ft, "--baseline", baseline, *b["bc-budget"], "--checkpoint", checkpoints[("c-bert", "all")]]
-            steps.append((f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", *downstream_step(args.runs_dir, exp, cmd),
-                          ["pretrain c-bert on all"]))
+            steps.append(Step(f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", *downstream_step(args.runs_dir, exp, cmd),
+                              ["pretrain c-bert on all"], "downstream"))
     for d in domains if ("c-bert", "all") in checkpoints and "recipe" in tasks and b["recipe"] else []:  # the fine-tuning recipes at equal steps
         flags, recipes = b["recipe"]
         for recipe, extra in recipes.items():
             exp = f"study-recipe-{recipe}"
             cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
                    "--finetune", "full", *flags, *extra, "--checkpoint", checkpoints[("c-bert", "all")]]
-            steps.append((f"downstream_bc {d} recipe: {recipe}", *downstream_step(args.runs_dir, exp, cmd), ["pretrain c-bert on all"]))
-    steps.append(("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
-                  [name for name, _, _, _ in steps]))
+            steps.append(Step(f"downstream_bc {d} recipe: {recipe}", *downstream_step(args.runs_dir, exp, cmd), ["pretrain c-bert on all"], "downstream"))
+    steps.append(Step("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
+                      [step.name for step in steps], "report"))
     return steps
 
 
-def slug(name: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in name).strip("_")
-
-
-def stage_of(name: str) -> str:
-    return "pretrain" if name.startswith("pretrain") else "zeroshot" if name.startswith("zero-shot") else "report" if name == "report" else "downstream"
-
-
-class StepJob:
-    """One study step as a submitit job: plans again where it runs (the checkpoints it needs exist by then),
-    prints and runs the step's command line, and records when it started and ended. On preemption or the
-    time limit it stops the command with Ctrl-C (a pre-training saves its checkpoint) and asks to be
-    requeued; the requeued job resumes (submitit's checkpointing protocol)."""
-
-    def __init__(self, args: Args, name: str, cwd: str, gpus=None):
-        self.args, self.name, self.cwd, self.gpus, self._proc = args, name, cwd, gpus, None  # gpus: the local executor's share
-
-    def __getstate__(self):  # the running process does not travel with a requeued job
-        return {k: v for k, v in self.__dict__.items() if k != "_proc"} | {"_proc": None}
-
-    def __call__(self):
-        os.chdir(self.cwd)
-        steps = {n: (cmd, state) for n, cmd, state, _ in plan(self.args)}
-        cmd, state = steps[self.name]
-        gpus = getattr(self.args, stage_of(self.name)).gpus if self.gpus is None else len(self.gpus)
-        if stage_of(self.name) == "pretrain" and gpus > 1:
-            cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={gpus}", *cmd[1:]]
-        import submitit
-
-        record = {"name": self.name, "command": " ".join(cmd[1:]), "start": time.time(), "job_id": submitit.JobEnvironment().job_id}
-        print(f"[{self.name}]\n$ {record['command']}", flush=True)
-        env = os.environ if self.gpus is None else dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, self.gpus)))
-        # Ctrl-C must reach the command even where this job inherited it ignored (a study started with `nohup ... &`)
-        self._proc = subprocess.Popen(cmd, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        record.update(returncode=self._proc.wait(), end=time.time())
-        os.makedirs(os.path.join(self.args.log_dir, "steps"), exist_ok=True)
-        with open(os.path.join(self.args.log_dir, "steps", slug(self.name) + ".json"), "w") as f:
-            json.dump(record, f)
-        if record["returncode"] != 0:
-            raise RuntimeError(f"step {self.name!r} failed with exit code {record['returncode']}: {record['command']}")
-        return record
-
-    def checkpoint(self):
-        import submitit
-
-        if self._proc is not None and self._proc.poll() is None:
-            self._proc.send_signal(signal.SIGINT)  # a pre-training writes its checkpoint on Ctrl-C
-            try:
-                self._proc.wait(timeout=120)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-        return submitit.helpers.DelayedSubmission(StepJob(self.args, self.name, self.cwd, self.gpus))
-
-
-def job_alive(executor, job_id: str) -> bool:
-    """Is a job that an earlier submission claimed still queued or running?"""
-    if executor.cluster == "slurm":
-        import submitit
-
-        return submitit.SlurmJob(folder=executor.folder, job_id=job_id).state in ("PENDING", "RUNNING", "REQUEUED", "CONFIGURING", "COMPLETING",
-                                                                                  "SUSPENDED", "RESIZING", "UNKNOWN")
-    try:
-        os.kill(int(job_id), 0)  # local jobs: the controller process
-        return True
-    except (OSError, ValueError):
-        return False
-
-
-def local_gpus() -> list:
-    """This machine's GPUs, for the local executor (CUDA_VISIBLE_DEVICES is not read: jobs get indices)."""
-    try:
-        return list(range(subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True).stdout.count("GPU ")))
-    except OSError:
-        return []
-
-
-def launch_submitit(args: Args):
-    """Submit each step that is not done once the steps it needs are done, at most `max_jobs` at a time; report
-    failures with their log and command, never start a failed step's dependents, and let the rest go on."""
-    import submitit
-
-    os.makedirs(os.path.join(args.log_dir, "claims"), exist_ok=True)
-    here = os.path.dirname(os.path.abspath(__file__))  # the jobs unpickle study.StepJob: they must find this module
-    os.environ["PYTHONPATH"] = os.pathsep.join([here] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
-    executor = submitit.AutoExecutor(folder=os.path.join(args.log_dir, "%j"), cluster=None if args.cluster == "auto" else args.cluster)
-    extra = dict(kv.split("=", 1) for kv in args.slurm_extra)
-    gpus = local_gpus() if executor.cluster != "slurm" else []  # local jobs get GPUs of their own, never one another's
-    limit = args.max_jobs or (2 if executor.cluster != "slurm" and not gpus else 0)
-    busy = {}  # local job -> its GPUs
-    names = [n for n, _, _, _ in plan(args)]
-    running, failed, skipped, elsewhere, submitted = {}, {}, set(), {}, 0
-    print(f"submitit ({executor.cluster}): {len(names)} steps, at most {limit or 'any number of'} jobs at a time; logs in {args.log_dir}/")
-    while True:
-        steps = {n: (cmd, state, needs) for n, cmd, state, needs in plan(args)}
-        for name, job in list(running.items()):
-            if job.done():
-                del running[name]
-                busy.pop(name, None)
-                try:
-                    job.result()
-                    print(f"done    {name}  (job {job.job_id})", flush=True)
-                except Exception as e:  # noqa: BLE001 - submitit raises the job's error, whatever it was
-                    failed[name] = job
-                    print(f"FAILED  {name}  (job {job.job_id})\n        log: {job.paths.stdout} and {job.paths.stderr}\n"
-                          f"        command: {' '.join(steps[name][0][1:])}\n        {str(e).strip().splitlines()[-1] if str(e).strip() else ''}", flush=True)
-        outputs = [p for pattern in ("*/zeroshot.json", "*/scores.json", "*/metrics.jsonl") for p in glob.glob(os.path.join(args.runs_dir, pattern))]
-        report = os.path.join(args.report_dir, "tables.md")
-        fresh_report = os.path.exists(report) and all(os.path.getmtime(report) >= os.path.getmtime(p) for p in outputs)
-        elsewhere = {n: j for n, j in elsewhere.items() if job_alive(executor, j)}  # claimed by another submission, still running
-        done = {n for n, (_, state, _) in steps.items() if (state == "done" or (n == "report" and fresh_report)) and n not in running and n not in elsewhere}
-        waiting = False
-        with open(os.path.join(args.log_dir, "claims", ".lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # one submission at a time decides what to claim
-            for name in names:
-                cmd, state, needs = steps[name]
-                if name in done or name in running or name in failed or name in skipped or name in elsewhere:
-                    waiting |= name in elsewhere
-                    continue
-                if any(d in failed or d in skipped for d in needs):
-                    skipped.add(name)
-                    print(f"skipped {name}: it needs {', '.join(d for d in needs if d in failed or d in skipped)}", flush=True)
-                    continue
-                waiting = True
-                if not all(d in done for d in needs) or (limit and len(running) >= limit):
-                    continue
-                claim = os.path.join(args.log_dir, "claims", slug(name) + ".json")
-                if os.path.exists(claim) and job_alive(executor, json.load(open(claim))["job_id"]):
-                    elsewhere[name] = json.load(open(claim))["job_id"]
-                    print(f"running elsewhere {name} (job {elsewhere[name]}): waiting for it", flush=True)
-                    continue
-                res = getattr(args, stage_of(name))
-                gpu_args = {"gpus_per_node": res.gpus}
-                if executor.cluster != "slurm":
-                    free = [g for g in gpus if all(g not in used for used in busy.values())]
-                    if gpus and res.gpus and len(free) < min(res.gpus, len(gpus)):
-                        continue  # waits for GPUs
-                    busy[name] = free[: min(res.gpus, len(gpus))]
-                    gpu_args = {"gpus_per_node": 0}  # the job hands its GPUs to the step itself (CUDA_VISIBLE_DEVICES)
-                executor.update_parameters(name=f"pasta-{slug(name)}"[:64], timeout_min=int(res.hours * 60), cpus_per_task=res.cpus, mem_gb=res.mem_gb,
-                                           slurm_partition=args.slurm_partition, slurm_additional_parameters=extra, **gpu_args)
-                job = executor.submit(StepJob(args, name, os.getcwd(), busy.get(name)))
-                with open(claim, "w") as f:
-                    json.dump({"job_id": job.job_id, "cluster": executor.cluster, "submitted": time.time()}, f)
-                running[name] = job
-                submitted += 1
-                print(f"submit  {name}  (job {job.job_id})", flush=True)
-        if not running and not waiting:
-            break
-        time.sleep(args.poll_seconds)
-    left = [n for n in names if n not in done]
-    print(f"submitted {submitted} jobs; {len(failed)} failed, {len(skipped)} not started because a step they need failed"
-          + (f"; not done: {', '.join(left)}" if left else "; every step is done"))
-    return 1 if failed else 0
+def job_command(step: Step, gpus: int) -> list:
+    """The command a job of `step` runs with `gpus` GPUs: a pre-training on more than one runs under torchrun (DistributedDataParallel)."""
+    if step.stage == "pretrain" and gpus > 1:
+        return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={gpus}", *step.command[1:]]
+    return step.command
 
 
 def run_local(args: Args):
@@ -440,10 +303,10 @@ def run_local(args: Args):
     t0, ran = time.time(), set()
     while True:
         steps = plan(args)
-        todo = [(i, step) for i, step in enumerate(steps, 1) if step[2] != "done" and step[0] not in ran]
+        todo = [(i, step) for i, step in enumerate(steps, 1) if step.state != "done" and step.name not in ran]
         if not todo:
             break
-        i, (name, cmd, _, _) = todo[0]
+        i, (name, cmd, _, _, _) = todo[0]
         ran.add(name)
         print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)
         if subprocess.run(cmd).returncode != 0:
@@ -452,7 +315,7 @@ def run_local(args: Args):
 
 
 if __name__ == "__main__":
-    import study  # submitit pickles study.StepJob by reference to this module, not to the __main__ copy of it
+    import study  # submitit pickles the jobs' study.Args by reference to this module, not to the __main__ copy of it
 
     args = tyro.cli(study.Args)
     if args.scale not in BUDGETS:
@@ -469,13 +332,17 @@ if __name__ == "__main__":
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
         raise SystemExit(f"error: --slurm-extra takes KEY=VALUE, got {bad[0]!r}")
     steps = plan(args)
-    done = sum(s == "done" for _, _, s, _ in steps)
+    done = sum(step.state == "done" for step in steps)
     print(f"{len(steps)} steps, {done} done already")
-    for i, (name, cmd, state, needs) in enumerate(steps, 1):
+    for i, step in enumerate(steps, 1):
+        name, state, needs = step.name, step.state, step.needs
+        cmd = job_command(step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0)  # what the step's job really runs
         print(f"[{i:>2}/{len(steps)}] {state:<7} {name}" + (f"\n          {' '.join(cmd[1:])}" if args.dry_run and state != "done" else "")
               + (f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}" if args.dry_run and needs and state != "done" else ""))
     if args.dry_run:
         sys.exit(0)
     if args.launcher == "submitit":
-        sys.exit(study.launch_submitit(args))
+        import study_submitit
+
+        sys.exit(study_submitit.launch_submitit(args))
     study.run_local(args)

@@ -6,6 +6,7 @@ import json
 import os
 
 import study
+import study_submitit
 from conftest import run_script
 
 
@@ -22,27 +23,28 @@ def test_dry_run_lists_and_skips(tmp_path):
     runs = tmp_path / "runs"
     args = study.Args(runs_dir=str(runs), domains="hopper", objectives="all", tasks="pretrain,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
     steps = study.plan(args)
-    names = [n for n, _, _, _ in steps]
+    names = [st.name for st in steps]
     # every task: 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
     # TD3-BC), the report, the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint,
     # the downstream budget: C-BERT full and no pre-training at twice the BC steps, and the four fine-tuning recipes
     assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 2 + 4 and names[-1] == "report"
-    default = [n for n, _, _, _ in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
+    default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
     # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot; BC of C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM
     # full, the raw MLP; the MLP's TD3-BC; the two budget checks; the four recipes; the report
     assert len(default) == 3 + 3 + 7 + 1 + 2 + 4 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
-    assert all(c[c.index("--runs-dir") + 1] == str(runs) for n, c, _, _ in steps if n != "report")  # every step writes where the study looks
-    budget = {n: (c, needs) for n, c, _, needs in steps if "budget" in n}
+    assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")  # every step writes where the study looks
+    budget = {st.name: (st.command, st.needs) for st in steps if "budget" in st.name}
     assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
     assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)]
     assert all(needs == ["pretrain c-gpt budget"] for n, (_, needs) in budget.items() if n.startswith("zero-shot c-gpt"))
-    assert all(s == "todo" for _, _, s, _ in steps[:-1])
+    assert all(st.state == "todo" for st in steps[:-1])
+    assert {st.stage for st in steps} == {"pretrain", "zeroshot", "downstream", "report"} and steps[0].stage == "pretrain"
     done = fake_pretrain(runs, "study-c-bert-multi", 10, 10)
     partial = fake_pretrain(runs, "study-c-gpt-multi", 4, 10)
     bc = runs / "hopper__study-bc-c-bert-all-full__c-bert-full__1__124"
     bc.mkdir()
     (bc / "scores.json").write_text("{}")
-    steps = {n: (c, s) for n, c, s, _ in study.plan(args)}
+    steps = {st.name: (st.command, st.state) for st in study.plan(args)}
     assert steps["pretrain c-bert on all"][1] == "done"
     cmd, state = steps["pretrain c-gpt on all"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(partial / "checkpoint.pt")]
@@ -52,14 +54,21 @@ def test_dry_run_lists_and_skips(tmp_path):
     started = runs / "hopper__study-bc-mlp__mlp__1__125"  # a downstream run that started and did not finish: resumed
     started.mkdir()
     (started / "config.json").write_text("{}")
-    cmd, state = {n: (c, s) for n, c, s, _ in study.plan(args)}["downstream_bc hopper: mlp"]
+    cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(started)]
     budget = fake_pretrain(runs, "study-budget-c-bert", 2500, 2500)
     assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
-    assert {n: c for n, c, _, _ in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
+    assert {st.name: st.command for st in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "21 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    gpus = run_script("study.py", "--runs-dir", str(runs), "--dry-run", "--launcher", "submitit", "--pretrain.gpus", "4", cwd=tmp_path)
+    assert gpus.returncode == 0, gpus.stderr
+    import re
+
+    torchrun = re.findall(r"-m torch.distributed.run --standalone --nproc_per_node=4 \S*(pasta_\w+.py) --domains all", gpus.stdout)
+    assert torchrun == ["pasta_cgpt.py", "pasta_mtm.py"]  # what those jobs run (C-BERT's pre-training is done: no command shown)
+    assert re.search(r"\n {10}\S*zeroshot_eval.py --checkpoint", gpus.stdout)  # a zero-shot job runs the script itself
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -73,20 +82,20 @@ def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, t
             tokens[d] = f["observations"].size + f["actions"].size  # one token per component
     expected = 2.0 * sum(tokens.values()) / tokens["hopper"]
     assert abs(study.matched_epochs(str(synthetic_data), "hopper", 2.0) - expected) < 0.01
-    steps = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper",
+    steps = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper",
                                                          tasks="pretrain,single-domain"))}
     single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
     assert multi[multi.index("--epochs") + 1] == "4" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 4.0)
 
 
 def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
-    steps = {n: needs for n, _, _, needs in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper",
+    steps = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper",
                                                                   tasks="pretrain,zeroshot,bc,td3bc,single-domain,controls"))}
     assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
     assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
     assert steps["downstream_bc hopper: random"] == ["pretrain c-bert on all"]  # the random-feature probe uses the architecture
     assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report"}
-    some = {n for n, _, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))}
+    some = {st.name for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))}
     assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
 
 
@@ -107,7 +116,7 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tm
     proc = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert proc.returncode == 0 and "submitted 5 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
     records = {r["name"]: r for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))}
-    needs = {n: d for n, _, _, d in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "elsewhere" / "runs"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
+    needs = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "elsewhere" / "runs"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
     assert set(records) == set(needs) and all(r["returncode"] == 0 for r in records.values())
     for name, r in records.items():  # nothing started before the steps it needs had ended
         assert all(records[d]["end"] <= r["start"] for d in needs[name]), name
@@ -143,7 +152,7 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     import sys
     import time
 
-    job = study.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path))
+    job = study_submitit.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path))
     script = ("import time\ntry:\n    open('ready', 'w').close()\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
               "    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n")
     job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as StepJob starts it
@@ -153,7 +162,7 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     resubmission = job.checkpoint()
     assert job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"  # it saved, as a pre-training does on Ctrl-C
     again = resubmission.function
-    assert isinstance(again, study.StepJob) and again.name == job.name and again._proc is None
+    assert isinstance(again, study_submitit.StepJob) and again.name == job.name and again._proc is None
     assert pickle.loads(pickle.dumps(job)).name == job.name  # the running process does not travel with the job
 
 
@@ -161,14 +170,14 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     def flag(cmd, name):
         return cmd[cmd.index(name) + 1]
 
-    demo = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls"))}
+    demo = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls"))}
     mlp, probe, full = demo["downstream_bc hopper: mlp"], demo["downstream_bc hopper: c-bert (all, probe)"], demo["downstream_bc hopper: c-bert (all, full)"]
     assert flag(mlp, "--seeds") == "20" and flag(probe, "--num-steps") == "20000" and flag(full, "--num-steps") == str(study.BC_STEPS)
     assert flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full  # all 16 settings
     assert full[-len(study.BC_RECIPE) - 2:-2] == study.BC_RECIPE and "--lr-schedule" not in mlp  # one recipe for the transformers; the MLP keeps its own
     assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "20000"  # the random-feature probe trains like a probe
     assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo  # not at demo scale
-    paper = {n: c for n, c, _, _ in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
+    paper = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
     assert flag(paper["downstream_td3bc hopper: c-bert (all, full)"], "--num-steps") == "140000"
     assert flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000" and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
     # the downstream budget check: one seed at twice the study's BC steps, the standard task only, C-BERT full and no pre-training
@@ -185,8 +194,9 @@ def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_p
 
     def plan(args):  # the zero-shot step appears once the pre-training is done, as it does when another process finished it
         done = "pretrain" in ran
-        return [("pretrain", ["python", "pretrain"], "done" if done else "todo", []), *([("zero-shot", ["python", "zero-shot"], "todo", [])] if done else []),
-                ("report", ["python", "report"], "always", [])]
+        return [study.Step("pretrain", ["python", "pretrain"], "done" if done else "todo", [], "pretrain"),
+                *([study.Step("zero-shot", ["python", "zero-shot"], "todo", [], "zeroshot")] if done else []),
+                study.Step("report", ["python", "report"], "always", [], "report")]
 
     monkeypatch.setattr(study, "plan", plan)
     monkeypatch.setattr(study.subprocess, "run", lambda cmd: ran.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
