@@ -64,6 +64,9 @@ class Args:
     """Adam's (beta1, beta2) (paper: PyTorch's defaults, 0.9 and 0.999)"""
     grad_clip: float = 0.0
     """clip of the gradient's global norm (0: none, the paper's)"""
+    past_actions: str = "keep"
+    """keep (the paper's windows: the past actions are in them) or mask (every past action token replaced by MASK, in training and
+    rollouts alike: a remedy for the gap between the dataset's past actions and the policy's own; component level only)"""
     dropout: float = 0.0
     """dropout in the part of the transformer that trains (embeddings, attention, MLP; pre-training used none)"""
     head_hidden: int = 512
@@ -125,6 +128,8 @@ def check_args(args: Args):
         raise SystemExit(f"error: unknown --finetune {args.finetune!r}; valid: probe, last-layer, full")
     if args.baseline != "mlp" and not args.checkpoint:
         raise SystemExit("error: --checkpoint is needed (or --baseline mlp)")
+    if args.past_actions not in ("keep", "mask"):
+        raise SystemExit(f"error: unknown --past-actions {args.past_actions!r}; valid: keep, mask")
     if args.lr_schedule not in ("constant", "cosine"):
         raise SystemExit(f"error: unknown --lr-schedule {args.lr_schedule!r}; valid: constant, cosine")
     if not 0.0 <= args.dropout < 1.0 or not 0.0 <= args.warmup_fraction < 1.0:
@@ -372,14 +377,19 @@ if __name__ == "__main__":
     val_steps = torch.from_numpy(np.sort(np.random.default_rng(1).choice(np.flatnonzero(held_out), min(args.val_samples, int(held_out.sum())), replace=False)))
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
     modality = ckpt is not None and ckpt["tokenization"] == "modality"
+    if args.past_actions == "mask" and (modality or args.baseline == "mlp"):
+        raise SystemExit("error: --past-actions mask needs a component-level checkpoint (the raw MLP reads no past actions)")
     causal = ckpt is not None and ckpt["attention"] == "causal"  # as it was pre-trained
     context_len = ckpt["model_config"]["context_len"] if ckpt else 0
     context_steps = (ckpt["args"].get("context_steps", 0) or common.matching_steps(args.domain, context_len)) if ckpt else 0
 
-    def windows(tok, first, ends):
+    def windows(tok, first, ends):  # the same in training, held-out errors and rollouts
         if modality:
             return common.cut_step_windows(tok, first, ends, args.domain, tokenizer, context_steps)
-        return common.cut_windows(tok, first, ends, args.domain, tokenizer, context_len)
+        w = common.cut_windows(tok, first, ends, args.domain, tokenizer, context_len)
+        if args.past_actions == "mask":  # the policy never reads past actions: the dataset's and its own look the same
+            w["tokens"] = torch.where(w["kinds"] == common.KIND_ACTION, tokenizer.mask_token, w["tokens"])
+        return w
 
     def inputs(ends):  # what the policy reads at the dataset steps `ends`
         if args.baseline == "mlp":

@@ -149,11 +149,18 @@ def check_scores(out, seeds=(1, 2)):
 @pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
 def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
     longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
+    longer += ["--past-actions", "mask"] if finetune == "probe" else []  # no past actions in any window: its own and the dataset's look the same
     run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer)
     check_scores(out)
     before = torch.load(tiny_checkpoint, weights_only=False)["model"]
     after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
     changed = {k for k in before if not torch.equal(before[k], after[k])}
+    own = {int(k): v for k, v in out["held_out_mse_own_actions"].items()}
+    for seed, curve in out["held_out_curves"].items():
+        if finetune == "probe":  # --past-actions mask
+            assert own[int(seed)] == pytest.approx(curve[-1][2], rel=1e-5)
+        else:
+            assert own[int(seed)] != pytest.approx(curve[-1][2], rel=1e-5)  # its own past actions are not the dataset's
     if finetune == "probe":
         assert changed == set()  # bit-identical
     elif finetune == "last-layer":
