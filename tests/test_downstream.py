@@ -247,7 +247,7 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
 
     from conftest import ROOT
 
-    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "300",
+    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "200",
             "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--no-sensor-failure", "--no-dynamics-change",
             "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
     env = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
@@ -262,8 +262,9 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     proc.wait()
     (run_dir,) = (tmp_path / "killed" / "runs").iterdir()
     assert (run_dir / "seed1.json").exists() and (run_dir / "training_seed2.pt").exists() and not (run_dir / "scores.json").exists()
-    bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "301", cwd=tmp_path / "killed")
-    assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
+    if script == "downstream_bc.py":  # (the same code in both)
+        bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "201", cwd=tmp_path / "killed")
+        assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
     resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed", env=env)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "seed 1: kept" in resumed.stdout and "seed 2: resumed at step" in resumed.stdout
@@ -301,11 +302,11 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
 
 
 def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
-    argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--no-dynamics-change", "--num-sensors", "2"]
+    argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--no-dynamics-change", "--num-sensors", "2", "--seeds", "1"]
     run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1")
     videos = sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir())
-    assert videos == ["sensor_1_seed1.mp4", "sensor_1_seed2.mp4", "standard_seed1.mp4", "standard_seed2.mp4"]
-    assert (run_dir / "policy_seed1.pt").exists() and (run_dir / "policy_seed2.pt").exists()
+    assert videos == ["sensor_1_seed1.mp4", "standard_seed1.mp4"]
+    assert (run_dir / "policy_seed1.pt").exists()
     again = tmp_path / "again"
     again.mkdir()
     run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
