@@ -127,7 +127,7 @@ BC_STEPS = 3000  # the demo study's BC steps (batch 64) for a transformer that t
 BUDGETS = {
     "demo": {"pretrain": ["--epochs", "4"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
              "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
-                 "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000"],
+                 "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000", "--save-model"],
                  "bc probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16", "--val-interval", "1000",
                               "--val-samples", "512", "--save-model", *BC_RECIPE],
                  "bc trained": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
