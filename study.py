@@ -290,6 +290,15 @@ def plan(args: Args):
     return steps
 
 
+def missing_output(args: Args, name: str):
+    """After a step's command succeeded: None if the study now counts the step done, else the one line that says it is not."""
+    step = next((s for s in plan(args) if s.name == name), None)
+    if step is None or step.state in ("done", "always"):
+        return None
+    return (f"step {name!r} succeeded but its output is not where the study looks ({args.runs_dir}/); it is not run again: "
+            f"check that its command writes there: {' '.join(step.command[1:])}")
+
+
 def job_command(step: Step, gpus: int) -> list:
     """The command a job of `step` runs with `gpus` GPUs: a pre-training on more than one runs under torchrun (DistributedDataParallel)."""
     if step.stage == "pretrain" and gpus > 1:
@@ -311,6 +320,8 @@ def run_local(args: Args):
         print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)
         if subprocess.run(cmd).returncode != 0:
             raise SystemExit(f"error: step {i} ({name}) failed; fix it and rerun `python study.py` to continue from there")
+        if problem := missing_output(args, name):
+            raise SystemExit(f"error: {problem}")
     print(f"\nstudy complete in {(time.time() - t0) / 60:.1f} min; report in {args.report_dir}/")
 
 

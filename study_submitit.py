@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 
-from study import Args, job_command, plan
+from study import Args, job_command, missing_output, plan
 
 
 def slug(name: str) -> str:
@@ -50,6 +50,8 @@ class StepJob:
             json.dump(record, f)
         if record["returncode"] != 0:
             raise RuntimeError(f"step {self.name!r} failed with exit code {record['returncode']}: {record['command']}")
+        if problem := missing_output(self.args, self.name):  # a failed job: the launcher does not submit it again
+            raise RuntimeError(problem)
         return record
 
     def checkpoint(self):

@@ -195,10 +195,27 @@ def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_p
     def plan(args):  # the zero-shot step appears once the pre-training is done, as it does when another process finished it
         done = "pretrain" in ran
         return [study.Step("pretrain", ["python", "pretrain"], "done" if done else "todo", [], "pretrain"),
-                *([study.Step("zero-shot", ["python", "zero-shot"], "todo", [], "zeroshot")] if done else []),
+                *([study.Step("zero-shot", ["python", "zero-shot"], "done" if "zero-shot" in ran else "todo", [], "zeroshot")] if done else []),
                 study.Step("report", ["python", "report"], "always", [], "report")]
 
     monkeypatch.setattr(study, "plan", plan)
     monkeypatch.setattr(study.subprocess, "run", lambda cmd: ran.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
     study.run_local(study.Args(runs_dir=str(tmp_path / "runs")))
     assert ran == ["pretrain", "zero-shot", "report"]
+
+
+def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkeypatch, tmp_path):
+    calls = []
+
+    def plan(args):  # the pre-training's command "succeeds" and writes nothing: the step stays todo
+        return [study.Step("pretrain x", ["python", "pretrain"], "todo", [], "pretrain"), study.Step("report", ["python", "report"], "always", ["pretrain x"], "report")]
+
+    monkeypatch.setattr(study, "plan", plan)
+    monkeypatch.setattr(study.subprocess, "run", lambda cmd: calls.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
+    try:
+        study.run_local(study.Args(runs_dir=str(tmp_path / "elsewhere")))
+        raise AssertionError("run_local went on")
+    except SystemExit as e:
+        message = str(e)
+    assert calls == ["pretrain"] and "succeeded but its output is not where the study looks" in message and str(tmp_path / "elsewhere") in message
+    assert "\n" not in message
