@@ -511,6 +511,7 @@ if __name__ == "__main__":
                 elif isinstance(m, common.SelfAttention):
                     m.dropout = args.dropout
         # ---------------------------------------------------------------------- behaviour cloning
+        trained = [p for p in policy.parameters() if p.requires_grad]  # clipped together, listed once
         optimizer = torch.optim.AdamW(param_groups(policy, args), betas=args.adam_betas)
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, args))
         state = {"policy": policy, "optimizer": optimizer, "schedule": schedule}  # what a checkpoint of the seed in training holds
@@ -534,7 +535,7 @@ if __name__ == "__main__":
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if args.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_([p for p in policy.parameters() if p.requires_grad], args.grad_clip)
+                torch.nn.utils.clip_grad_norm_(trained, args.grad_clip)
             optimizer.step()
             schedule.step()
             if step % 50 == 0 or step == args.num_steps - 1:
