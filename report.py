@@ -374,15 +374,17 @@ def recipe_curves(recipe_rows):
         if r["curve"]:
             label = next(iter(groups_of([r])))
             out.setdefault((r["domain"], label, r["recipe"]), []).append(r)
-    curves = {}
-    for key, group in sorted(out.items()):
-        by_step = {}
-        for r in {(r["run"], r["seed"]): r for r in group}.values():
-            for step, _, mse in r["curve"]:
-                by_step.setdefault(step, []).append(mse)
-        steps = sorted(by_step)
-        curves[key] = (steps, [float(np.mean(by_step[k])) for k in steps], group)
-    return curves
+    return {key: (*mean_curve(group), group) for key, group in sorted(out.items())}
+
+
+def mean_curve(rows):
+    """(steps, held-out MSE at each step, the mean over the rows' runs and seeds) of rows with a curve."""
+    by_step = {}
+    for r in {(r["run"], r["seed"]): r for r in rows}.values():
+        for step, _, mse in r["curve"]:
+            by_step.setdefault(step, []).append(mse)
+    steps = sorted(by_step)
+    return steps, [float(np.mean(by_step[k])) for k in steps]
 
 
 def recipe_table(recipe_rows, reps, seed):
@@ -499,16 +501,11 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
         fig.savefig(os.path.join(out, "pretraining_budget.png"), dpi=100), plt.close(fig)
         written.append("pretraining_budget.png")
     # held-out (open-loop) action error of behaviour cloning against training steps, mean over seeds and domains
-    curves = {}
-    for label, group in groups_of([r for r in select(rows, algorithm="bc", task="standard") if r["curve"]]).items():
-        for r in {(r["run"], r["seed"]): r for r in group}.values():
-            for step, _, mse in r["curve"]:
-                curves.setdefault(label, {}).setdefault(step, []).append(mse)
+    curves = {label: mean_curve(group) for label, group in groups_of([r for r in select(rows, algorithm="bc", task="standard") if r["curve"]]).items()}
     if curves:
         fig, ax = plt.subplots(figsize=(6, 4))
-        for i, (label, by_step) in enumerate(sorted(curves.items())):
-            steps = sorted(by_step)
-            ax.plot(steps, [np.mean(by_step[k]) for k in steps], marker=".", label=label, color=plt.cm.tab20(i % 20))  # more lines than tab10 has colours
+        for i, (label, (steps, mse)) in enumerate(sorted(curves.items())):
+            ax.plot(steps, mse, marker=".", label=label, color=plt.cm.tab20(i % 20))  # more lines than tab10 has colours
         ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
         ax.set_title("Behaviour cloning: held-out error")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
