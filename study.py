@@ -186,9 +186,11 @@ def output_state(runs_dir: str, exp_name: str, output: str) -> str:
 def downstream_step(runs_dir: str, exp_name: str, cmd: list):
     """(command, state) of a BC / TD3-BC step: 'partial' (resumed with --resume) when its latest run started and did not finish."""
     run = find_run(runs_dir, exp_name)
-    if run and not os.path.exists(os.path.join(run, "scores.json")) and os.path.exists(os.path.join(run, "config.json")):
+    if run and os.path.exists(os.path.join(run, "scores.json")):
+        return cmd, "done"
+    if run and os.path.exists(os.path.join(run, "config.json")):
         return cmd + ["--resume", run], "partial"
-    return cmd, output_state(runs_dir, exp_name, "scores.json")
+    return cmd, "todo"
 
 
 def pretrain_state(run_dir):
