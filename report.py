@@ -11,6 +11,9 @@ and PNG figures to `--out`. Statistics come from rliable: means and IQMs with 95
 intervals, performance profiles. A cell with no runs is shown as missing, never filled in.
 
     python report.py --runs runs --out report
+    python report.py --animate "SAC expert=videos/<collect run>/hopper_expert.mp4" "C-BERT=videos/<bc run>/standard_seed1.mp4" --out docs
+
+The second form tiles --capture-video episodes side by side into one looping GIF (the README's animation).
 """
 
 import glob
@@ -63,6 +66,17 @@ class Args:
     recipe: str = "study-recipe-"
     """runs whose --exp-name starts with this compare fine-tuning recipes (study.py's recipe task): they go to bc_recipes.png
     and its table, their scores to no other table or figure"""
+    animate: tuple[str, ...] = ()
+    """instead: LABEL=VIDEO pairs (mp4s of --capture-video: collect_sac.py's expert, the downstream scripts' policies), played side by
+    side from their first step, each under its label, as one looping GIF: <out>/<animation_name>"""
+    animation_name: str = "hopper.gif"
+    """the GIF's file name in --out"""
+    animation_seconds: float = 8.0
+    """seconds of each episode shown (from its start); an episode that ended sooner holds its last frame, marked with its end"""
+    animation_fps: float = 12.5
+    """frames per second of the GIF (each video is sampled at this rate)"""
+    animation_scale: float = 0.5
+    """each tile's size relative to its video (a 240 x 320 video: 120 x 160)"""
 
 
 def load_runs(root: str, exp_prefix: str = ""):
@@ -534,6 +548,48 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
     return written
 
 
+def animation(videos: list, path: str, seconds: float, fps: float, scale: float):
+    """Tile labelled videos [(label, mp4)] side by side into a looping GIF at `path`, each sampled at `fps` for `seconds` from its
+    start, its label above and the time below it ("ended" once an episode is over and its last frame held); one palette for all
+    frames. Returns the number of frames."""
+    import imageio
+    from PIL import Image, ImageDraw, ImageFont
+
+    n, clips = int(round(seconds * fps)), []
+    for label, video in videos:
+        reader = imageio.get_reader(video)
+        rate, frames = float(reader.get_meta_data()["fps"]), []
+        for k, frame in enumerate(reader):  # keep only the frames shown
+            if len(frames) < n and k >= round(len(frames) * rate / fps):
+                frames.append(Image.fromarray(frame).resize((int(frame.shape[1] * scale), int(frame.shape[0] * scale)), Image.LANCZOS))
+        reader.close()
+        if not frames:
+            raise SystemExit(f"error: {video} has no frames")
+        clips.append((label, frames, len(frames)))
+    font = ImageFont.load_default(size=max(10, int(28 * scale)))
+    tile_w, tile_h = max(c[1][0].width for c in clips), max(c[1][0].height for c in clips)
+    band = int(font.size * 1.6)
+    sheet = []
+    for i in range(n):
+        canvas = Image.new("RGB", (tile_w * len(clips), tile_h + 2 * band), "white")
+        draw = ImageDraw.Draw(canvas)
+        for j, (label, frames, shown) in enumerate(clips):
+            canvas.paste(frames[min(i, shown - 1)], (j * tile_w, band))
+            draw.text((j * tile_w + 4, band * 0.2), label, fill="black", font=font)
+            when = f"t = {min(i, shown - 1) / fps:.1f} s" + (" (ended)" if i >= shown else "")
+            draw.text((j * tile_w + 4, band + tile_h + band * 0.2), when, fill="firebrick" if i >= shown else "black", font=font)
+        sheet.append(canvas)
+    picked = sheet[:: max(1, len(sheet) // 16)] + sheet[-1:]  # one palette, from frames spread over the whole animation
+    montage = Image.new("RGB", (sheet[0].width, sheet[0].height * len(picked)))
+    for k, frame in enumerate(picked):
+        montage.paste(frame, (0, k * sheet[0].height))
+    palette = montage.quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in sheet]
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0, optimize=True)
+    return len(frames)
+
+
 def dataset_report(folder: str, out: str):
     """Markdown table of each dataset's statistics beside its references, and a PNG of the SAC agents' learning curves."""
     import matplotlib
@@ -573,6 +629,14 @@ def dataset_report(folder: str, out: str):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if args.animate:
+        pairs = [a.split("=", 1) for a in args.animate]
+        if bad := [a for a, p in zip(args.animate, pairs) if len(p) != 2 or not os.path.isfile(p[1])]:
+            raise SystemExit(f"error: --animate takes LABEL=VIDEO pairs of existing files; not one: {bad[0]!r}")
+        path = os.path.join(args.out, args.animation_name)
+        count = animation(pairs, path, args.animation_seconds, args.animation_fps, args.animation_scale)
+        print(f"{len(pairs)} videos, {count} frames at {args.animation_fps:g} fps -> {path} ({os.path.getsize(path) / 1e6:.2f} MB)")
+        raise SystemExit(0)
     if args.datasets:
         if not glob.glob(os.path.join(args.datasets, "*.npz")):
             raise SystemExit(f"error: no datasets in {args.datasets}")

@@ -2,17 +2,28 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (--capture-video): MuJoCo reads it when first imported
+# JAX's persistent compilation cache, one per test session: every script the tests start compiles the same Brax steps, and a
+# subprocess that finds them compiled skips the 10-40 s of XLA (the same executables, so the same numbers). Set before jax is imported.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE = tempfile.mkdtemp(prefix="pasta-tests-jax-cache-")
 
 import common
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def pytest_unconfigure(config):
+    if "_JAX_CACHE" in globals():
+        shutil.rmtree(_JAX_CACHE, ignore_errors=True)
 
 
 def write_synthetic_dataset(folder, domain, episodes=6, length=60, seed=0):

@@ -265,3 +265,30 @@ def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
     const = table["constant, lr 0.0003"]
     assert const[1] == "c-bert full" and const[3:7] == ["1000", "3", f"{0.3 - 0.1:.4f}", "0.2500"] and const[7].startswith("9.000 [8.000, 10.000]")
     assert (tmp_path / "out" / "bc_recipes.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_animation_tiles_labelled_videos_and_holds_an_ended_episode(tmp_path):
+    import imageio
+    from PIL import Image
+
+    long = [np.full((40, 60, 3), (10 * k, 200, 40), np.uint8) for k in range(25)]  # 1 s at 25 fps, a new shade every frame
+    short = [np.full((40, 60, 3), (200, 10 * k, 40), np.uint8) for k in range(15)]  # ends at 0.6 s: 3 frames at 5 fps
+    imageio.mimwrite(tmp_path / "long.mp4", long, fps=25, macro_block_size=4)
+    imageio.mimwrite(tmp_path / "short.mp4", short, fps=25, macro_block_size=4)
+    n = report.animation([("hops", str(tmp_path / "long.mp4")), ("falls", str(tmp_path / "short.mp4"))], str(tmp_path / "a.gif"), seconds=1.0,
+                         fps=5.0, scale=1.0)
+    gif = Image.open(tmp_path / "a.gif")
+    assert n == gif.n_frames == 5 and gif.info["loop"] == 0 and gif.info["duration"] == 200
+    frames = []
+    for i in range(n):
+        gif.seek(i)
+        frames.append(np.asarray(gif.convert("RGB"), np.int16))
+    band = (gif.height - 40) // 2
+    assert gif.width == 120 and band > 0
+    left, right = [f[band + 5 : band + 35, 5:55] for f in frames], [f[band + 5 : band + 35, 65:115] for f in frames]
+    assert all(np.abs(left[i + 1] - left[i]).mean() > 5 for i in range(n - 1))  # the long episode moves on every frame
+    assert np.abs(right[2] - right[1]).mean() > 5 and all(np.abs(right[i] - right[2]).max() <= 2 for i in (3, 4))  # the short one ends: held
+    bottom = [f[band + 40 :, 60:] for f in frames]
+    assert np.abs(bottom[3] - bottom[2]).max() > 0  # "ended" is written under it
+    bad = run_script("report.py", "--animate", f"x={tmp_path / 'missing.mp4'}", "--out", str(tmp_path), cwd=str(tmp_path))
+    assert bad.returncode != 0 and "LABEL=VIDEO pairs of existing files" in bad.stderr and "Traceback" not in bad.stderr
