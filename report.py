@@ -127,6 +127,7 @@ def recipe_label(args: dict) -> str:
     parts += [f"clip {args['grad_clip']:g}"] if args.get("grad_clip") else []
     parts += [f"head lr {args['head_lr']:g}"] if args.get("head_lr") else []
     parts += [f"dropout {args['dropout']:g}"] if args.get("dropout") else []
+    parts += ["past actions masked"] if args.get("past_actions", "keep") == "mask" else []
     return ", ".join(parts)
 
 

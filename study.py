@@ -119,6 +119,7 @@ RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's const
     "cosine": STANDARD_RECIPE,
     "cosine-head-lr": STANDARD_RECIPE + ["--head-lr", "1e-3"],
     "cosine-dropout": STANDARD_RECIPE + ["--dropout", "0.1"],
+    "cosine-mask-past-actions": STANDARD_RECIPE + ["--past-actions", "mask"],  # the remedy for the own-action gap: no past action is read
 }
 
 BC_RECIPE = RECIPES["cosine"]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's

@@ -248,7 +248,7 @@ def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
     write_run(runs, "a", "bc", "hopper", scores=sensor_scores(np.random.default_rng(7)), exp_name="study-bc-c-bert-all-full")
     curve = [[k, 0.5, 0.3 - k / 10000] for k in range(100, 1001, 100)]
     for name, args, score in (("constant", {}, 7.0), ("cosine", {"lr_schedule": "cosine", "warmup_fraction": 0.05, "weight_decay": 0.01,
-                                                               "adam_betas": [0.9, 0.95], "grad_clip": 1.0, "head_lr": 1e-3}, 9.0)):
+                                                               "adam_betas": [0.9, 0.95], "grad_clip": 1.0, "head_lr": 1e-3, "past_actions": "mask"}, 9.0)):
         scores = {("standard", "standard", s): score + s for s in (1, 2, 3)}
         write_run(runs, name, "bc", "hopper", scores=scores, exp_name=f"study-recipe-{name}", extra={"held_out_curves": {str(s): curve for s in (1, 2, 3)}})
         out = json.load(open(runs / name / "scores.json"))
@@ -261,7 +261,7 @@ def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
     before = md.split("## Fine-tuning recipes")[0]
     assert "9.000" not in before and "11.000" not in before  # the recipe runs' scores are in no other table
     table = {c[2]: c for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Fine-tuning recipes") if line.startswith("| hopper"))}
-    assert set(table) == {"constant, lr 0.0003", "cosine (warm-up 5%), lr 0.0003, AdamW wd 0.01, betas 0.9/0.95, clip 1, head lr 0.001"}
+    assert set(table) == {"constant, lr 0.0003", "cosine (warm-up 5%), lr 0.0003, AdamW wd 0.01, betas 0.9/0.95, clip 1, head lr 0.001, past actions masked"}
     const = table["constant, lr 0.0003"]
     assert const[1] == "c-bert full" and const[3:7] == ["1000", "3", f"{0.3 - 0.1:.4f}", "0.2500"] and const[7].startswith("9.000 [8.000, 10.000]")
     assert (tmp_path / "out" / "bc_recipes.png").read_bytes()[:4] == b"\x89PNG"

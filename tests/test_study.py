@@ -26,12 +26,12 @@ def test_dry_run_lists_and_skips(tmp_path):
     names = [st.name for st in steps]
     # every task: 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
     # TD3-BC), the report, the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint,
-    # the downstream budget: C-BERT full and no pre-training at twice the BC steps, and the four fine-tuning recipes
-    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 2 + 4 and names[-1] == "report"
+    # the downstream budget: C-BERT full and no pre-training at twice the BC steps, and the five fine-tuning recipes
+    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 2 + 5 and names[-1] == "report"
     default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
     # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot; BC of C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM
-    # full, the raw MLP; the MLP's TD3-BC; the two budget checks; the four recipes; the report
-    assert len(default) == 3 + 3 + 7 + 1 + 2 + 4 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
+    # full, the raw MLP; the MLP's TD3-BC; the two budget checks; the five recipes; the report
+    assert len(default) == 3 + 3 + 7 + 1 + 2 + 5 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
     assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")  # every step writes where the study looks
     budget = {st.name: (st.command, st.needs) for st in steps if "budget" in st.name}
     assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
@@ -61,7 +61,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert {st.name: st.command for st in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "21 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "22 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
     gpus = run_script("study.py", "--runs-dir", str(runs), "--dry-run", "--launcher", "submitit", "--pretrain.gpus", "4", cwd=tmp_path)
     assert gpus.returncode == 0, gpus.stderr
     import re
