@@ -75,6 +75,9 @@ class Args:
     """hidden units of each layer of the raw-observation MLP baseline (paper: at least 3 x 256)"""
     mlp_layers: int = 3
     """hidden layers of the raw-observation MLP baseline"""
+    mlp_input: str = "raw"
+    """raw (the paper's MLP: the observations as they are) or bins (the observations the transformer sees: mu-law bins decoded to their
+    centres, in training, held-out errors and rollouts: does the tokenizer's resolution limit imitation?)"""
     num_eval_envs: int = 4
     """rollouts per seed and evaluation setting (paper: 256)"""
     episode_length: int = 1000
@@ -128,6 +131,10 @@ def check_args(args: Args):
         raise SystemExit(f"error: unknown --finetune {args.finetune!r}; valid: probe, last-layer, full")
     if args.baseline != "mlp" and not args.checkpoint:
         raise SystemExit("error: --checkpoint is needed (or --baseline mlp)")
+    if args.mlp_input not in ("raw", "bins"):
+        raise SystemExit(f"error: unknown --mlp-input {args.mlp_input!r}; valid: raw, bins")
+    if args.mlp_input != "raw" and args.baseline != "mlp":
+        raise SystemExit("error: --mlp-input is the raw MLP's (--baseline mlp)")
     if args.past_actions not in ("keep", "mask"):
         raise SystemExit(f"error: unknown --past-actions {args.past_actions!r}; valid: keep, mask")
     if args.lr_schedule not in ("constant", "cosine"):
@@ -289,9 +296,10 @@ def render_video(mj_model, trajectory, path: str, fps: float, height: int = 240,
 class Policy(nn.Module):
     """tanh(head(T(s_t))) on a (pre-trained) transformer, or an MLP on normalised raw observations."""
 
-    def __init__(self, encoder, args: Args, spec, obs_mean, obs_std, causal: bool):
+    def __init__(self, encoder, args: Args, spec, obs_mean, obs_std, causal: bool, tokenizer=None):
         super().__init__()
         self.encoder, self.causal = encoder, causal
+        self.bins = tokenizer if encoder is None and args.mlp_input == "bins" else None  # the MLP on the tokenizer's resolution
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
         if encoder is None:
@@ -317,6 +325,7 @@ class Policy(nn.Module):
 
     def forward(self, window=None, obs=None, features=None, trunk=None):
         if self.encoder is None:
+            obs = obs if self.bins is None else self.bins.decode(self.bins.encode(obs, "observations"))
             return torch.tanh(self.head((obs - self.obs_mean) / self.obs_std))
         return torch.tanh(self.head(self.representation(window, features, trunk)))
 
@@ -493,7 +502,7 @@ if __name__ == "__main__":
                 with torch.random.fork_rng():
                     torch.manual_seed(args.seed if args.baseline == "random" else seed)
                     encoder = type(encoder)(encoder.cfg, *([list(ckpt["domains"])] if modality else [])).to(device)
-        policy = Policy(encoder, args, spec, obs_mean, obs_std, causal).to(device)
+        policy = Policy(encoder, args, spec, obs_mean, obs_std, causal, tokenizer).to(device)
         if cache and features is None:  # the same frozen weights for every seed
             features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
         if cache_trunk and trunk_cache is None:

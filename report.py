@@ -91,6 +91,7 @@ def load_runs(root: str, exp_prefix: str = ""):
             continue
         pre = run.get("pretrain_domains") or []
         method = {"mlp": "mlp", "scratch": "scratch", "random": "random features"}.get(run["baseline"], "pretrained")
+        method = "mlp on bins" if method == "mlp" and run.get("args", {}).get("mlp_input", "raw") != "raw" else method  # a control: in no MLP cell
         curves = run.get("held_out_curves", {})
         def row(method, task, variant, seed, score, **policy):
             return dict(algorithm=run["algorithm"], domain=run["domain"], method=method, task=task, variant=variant, seed=seed, score=score, run=path,

@@ -186,6 +186,18 @@ def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
         assert not torch.equal(a["head.0.weight"], b["head.0.weight"])  # the heads train, one per seed
 
 
+def test_the_mlp_on_bins_sees_the_observations_the_transformer_sees():
+    spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
+    obs = torch.from_numpy(np.random.default_rng(0).normal(size=(64, spec.obs_dim)).astype(np.float32))
+    torch.manual_seed(0)
+    raw = D.Policy(None, D.Args(baseline="mlp"), spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False, tokenizer=tok)
+    bins = D.Policy(None, D.Args(baseline="mlp", mlp_input="bins"), spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False, tokenizer=tok)
+    bins.load_state_dict(raw.state_dict())  # the same weights: only the input differs
+    seen = tok.decode(tok.encode(obs))
+    assert torch.equal(bins(obs=obs), raw(obs=seen)) and torch.equal(bins(obs=seen), raw(obs=seen))  # bin centres stay in their bins
+    assert (bins(obs=obs) - raw(obs=obs)).abs().max() > 1e-4
+
+
 def test_cached_representations_match_the_training_windows(tiny_checkpoint, synthetic_data):
     """Probing caches T(s) of every dataset step: row t must be the representation of the window ending at t."""
     encoder, ckpt = D.load_checkpoint(str(tiny_checkpoint))
@@ -228,6 +240,7 @@ def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
     (["--checkpoint", "CKPT", "--num-sensors", "12"], "out of range"),
     (["--checkpoint", "CKPT", "--gravities", "1.0", "-4"], "must be positive"),
     (["--baseline", "none"], "--checkpoint is needed"),
+    (["--checkpoint", "CKPT", "--mlp-input", "bins"], "--mlp-input is the raw MLP's"),
 ])
 def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
     argv = [str(tiny_checkpoint) if a == "CKPT" else a for a in argv]
