@@ -242,7 +242,9 @@ def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, to
         o = torch.from_dlpack(state.obs).to(device) * keep  # (E, K), failed sensors read 0
         rows = torch.arange(E, device=device) * horizon + t
         history[rows, : spec.obs_dim] = tokenizer.encode(o, "observations")
-        a = policy(obs=o) if windows is None else policy(window=windows(history, first, rows))
+        live = alive.bool()  # an ended env's action is never scored: the policy runs on the live ones only
+        a = torch.zeros(E, spec.act_dim, device=device)
+        a[live] = policy(obs=o[live]) if windows is None else policy(window=windows(history, first, rows[live]))
         history[rows, spec.obs_dim :] = tokenizer.encode(a, "actions")
         state = env_step(state, jax.dlpack.from_dlpack(a.float().contiguous()))
         total += alive * torch.from_dlpack(state.reward).to(device)

@@ -72,17 +72,42 @@ def test_the_time_limit_runs_in_the_evaluation_env(hopper_env):
 
 
 class Recorder(nn.Module):
-    """A policy that plays fixed pseudo-random actions and keeps every window it is shown."""
+    """A policy that plays fixed pseudo-random actions and keeps every window it is shown, with the envs they are of
+    (`envs`: set by the test's `windows`, which sees the history rows the rollout windows)."""
 
     def __init__(self, n_envs, horizon):
         super().__init__()
         self.actions = torch.rand(horizon, n_envs, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
-        self.seen, self.t = [], 0
+        self.seen, self.t, self.envs = [], 0, None
 
     def forward(self, window=None, obs=None):
-        self.seen.append({k: v.clone() for k, v in window.items()})
+        self.seen.append(({k: v.clone() for k, v in window.items()}, self.envs.clone()))
         self.t += 1
-        return self.actions[self.t - 1]
+        return self.actions[self.t - 1][self.envs]
+
+
+def test_the_policy_runs_on_the_live_envs_only_and_scores_as_if_on_all(hopper_env):
+    import jax
+
+    reset, step = hopper_env
+    spec, tok, E, H = common.DOMAINS["hopper"], common.Tokenizer(), 3, 30
+    keep, rows = torch.ones(E, spec.obs_dim), []
+
+    def policy(obs=None):  # row-wise (elementwise), so its action for an env is the same in a batch of any size: falls soon
+        rows.append(len(obs))
+        return torch.tanh(8.0 * obs[:, 1:4] + 1.0)
+
+    returns = D.rollout(policy, reset, step, keep, 3, H, spec, tok, None, "cpu")
+    state, total, alive, live = reset(jax.random.split(jax.random.PRNGKey(3), E)), np.zeros(E), np.ones(E), []
+    for t in range(H):  # the reference: the policy on every env, each env's reward summed while it lives
+        live.append(int(alive.sum()))
+        state = step(state, jax.numpy.asarray(policy(obs=torch.from_numpy(np.asarray(state.obs))).numpy()))
+        total += alive * np.asarray(state.reward)
+        alive *= 1.0 - np.asarray(state.done)
+        if not alive.any():
+            break
+    assert rows[: len(live)] == live and min(live) < E  # an env ended on the way, and the policy then saw the others only
+    np.testing.assert_allclose(returns.numpy(), total, rtol=1e-6)  # summed in float32 there, float64 here
 
 
 def test_rollout_windows_match_the_training_windows(hopper_env):
@@ -95,6 +120,7 @@ def test_rollout_windows_match_the_training_windows(hopper_env):
     policy = Recorder(3, H)
 
     def windows(tokens, first, ends):
+        policy.envs = ends // H
         return common.cut_windows(tokens, first, ends, "hopper", tok, 128)
 
     D.rollout(policy, reset, step, keep, 5, H, spec, tok, windows, "cpu")
@@ -110,9 +136,12 @@ def test_rollout_windows_match_the_training_windows(hopper_env):
         steps = common.step_tokens(tok, obs[e], policy.actions[:T, e].numpy())
         ref = common.cut_windows(steps, np.zeros(T, int), np.arange(T), "hopper", tok, 128)
         for t in range(T):
-            for k in ("tokens", "components", "kinds", "valid", "length"):
-                assert torch.equal(policy.seen[t][k][e], ref[k][t]), (e, t, k)
-    last = policy.seen[-1]
+            seen, envs = policy.seen[t]
+            if e in envs.tolist():  # while env e lives
+                for k in ("tokens", "components", "kinds", "valid", "length"):
+                    assert torch.equal(seen[k][envs.tolist().index(e)], ref[k][t]), (e, t, k)
+    last, envs = policy.seen[-1]
+    assert envs.tolist()[:2] == [0, 1]  # envs 0 and 1 live to the end: the checks below read them
     n = int(last["length"][1])
     assert last["tokens"][1, n - spec.obs_dim + 2] == tok.encode(np.zeros(1))[0]  # env 1's sensor 2 reads 0 in s_t
     assert last["tokens"][0, n - spec.obs_dim + 2] != tok.encode(np.zeros(1))[0]
