@@ -459,8 +459,9 @@ if __name__ == "__main__":
         run_name = os.path.basename(run_dir)
         with open(os.path.join(run_dir, "config.json")) as f:
             config = json.load(f)
-        now = json.loads(json.dumps(asdict(args)))
-        if differ := [k for k in now if k not in ("resume", "wandb_mode") and config["args"].get(k) != now[k]]:
+        now, default = json.loads(json.dumps(asdict(args))), json.loads(json.dumps(asdict(Args())))
+        # an option the run's config lacks came after it: the run had its default (a new option defaults to the old behaviour)
+        if differ := [k for k in now if k not in ("resume", "wandb_mode") and config["args"].get(k, default[k]) != now[k]]:
             raise SystemExit(f"error: --resume {run_dir}: this command differs from that run's in {', '.join('--' + k.replace('_', '-') for k in differ)}")
         wandb_id = config["wandb_id"]
     video_env = None

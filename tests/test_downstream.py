@@ -292,7 +292,7 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "200",
             "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--no-sensor-failure", "--no-dynamics-change",
             "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
-    env = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    env = {}
     whole, _ = run_downstream_dir(script, tmp_path / "whole", argv, env)
     (tmp_path / "killed").mkdir()
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path / "killed", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -307,6 +307,9 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     if script == "downstream_bc.py":  # (the same code in both)
         bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "201", cwd=tmp_path / "killed")
         assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
+    config = json.load(open(run_dir / "config.json"))
+    del config["args"]["video_settings"]  # as a run written before that option existed: it had the default, and resumes
+    json.dump(config, open(run_dir / "config.json", "w"))
     resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed", env=env)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "seed 1: kept" in resumed.stdout and "seed 2: resumed at step" in resumed.stdout
