@@ -123,7 +123,7 @@ RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's const
 }
 
 BC_RECIPE = RECIPES["cosine"]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
-BC_STEPS = 3000  # the demo study's BC steps (batch 64) for a transformer that trains; bc-budget checks them against twice as many
+BC_STEPS = 6000  # the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000); bc-budget checks them against twice as many
 
 BUDGETS = {
     "demo": {"pretrain": ["--epochs", "4"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
@@ -185,8 +185,13 @@ def output_state(runs_dir: str, exp_name: str, output: str) -> str:
 
 
 def downstream_step(runs_dir: str, exp_name: str, cmd: list):
-    """(command, state) of a BC / TD3-BC step: 'partial' (resumed with --resume) when its latest run started and did not finish."""
+    """(command, state) of a BC / TD3-BC step: 'partial' (resumed with --resume) when its latest run started and did not finish.
+    A run of other --num-steps (made before the study's budget changed) is not the step's: a new run is planned."""
     run = find_run(runs_dir, exp_name)
+    if run and os.path.exists(os.path.join(run, "config.json")) and "--num-steps" in cmd:
+        steps = json.load(open(os.path.join(run, "config.json"))).get("args", {}).get("num_steps")
+        if steps is not None and str(steps) != cmd[cmd.index("--num-steps") + 1]:
+            run = None
     if run and os.path.exists(os.path.join(run, "scores.json")):
         return cmd, "done"
     if run and os.path.exists(os.path.join(run, "config.json")):

@@ -53,9 +53,15 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
     started = runs / "hopper__study-bc-mlp__mlp__1__125"  # a downstream run that started and did not finish: resumed
     started.mkdir()
-    (started / "config.json").write_text("{}")
+    (started / "config.json").write_text(json.dumps({"args": {"num_steps": 20000}}))
     cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(started)]
+    stale = runs / "hopper__study-bc-mlp__mlp__1__126"  # a later run of another budget (the study's budget changed since): a new run
+    stale.mkdir()
+    (stale / "config.json").write_text(json.dumps({"args": {"num_steps": 500}}))
+    (stale / "scores.json").write_text("{}")
+    cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
+    assert state == "todo" and "--resume" not in cmd
     budget = fake_pretrain(runs, "study-budget-c-bert", 2500, 2500)
     assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
     assert {st.name: st.command for st in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
