@@ -336,8 +336,12 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
     policy = Recorder(3, 30)
     keep = D.sensor_mask(np.array([-1, -1, -1]), 11)
     spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
-    total, trajectories = D.rollout(policy, reset, step, keep, 5, 30, spec, tok, lambda h, f, e: common.cut_windows(h, f, e, "hopper", tok, 128), "cpu",
-                                    record=(0, 2))
+
+    def windows(history, first, ends):
+        policy.envs = ends // 30  # the envs the windows are of
+        return common.cut_windows(history, first, ends, "hopper", tok, 128)
+
+    total, trajectories = D.rollout(policy, reset, step, keep, 5, 30, spec, tok, windows, "cpu", record=(0, 2))
     assert set(trajectories) == {0, 2} and 0 < len(trajectories[0]) <= len(policy.seen)
     env = envs.get_environment("hopper", backend="positional")
     frames = D.render_video(env.sys.mj_model, trajectories[0], str(tmp_path / "v" / "standard_seed1.mp4"), fps=1 / env.dt)
