@@ -567,29 +567,30 @@ def animation(videos: list, path: str, seconds: float, fps: float, scale: float)
         reader.close()
         if not frames:
             raise SystemExit(f"error: {video} has no frames")
-        clips.append((label, frames, len(frames)))
+        clips.append((label, frames))
     font = ImageFont.load_default(size=max(10, int(28 * scale)))
-    tile_w, tile_h = max(c[1][0].width for c in clips), max(c[1][0].height for c in clips)
+    tile_w, tile_h = max(f[0].width for _, f in clips), max(f[0].height for _, f in clips)
     band = int(font.size * 1.6)
     sheet = []
     for i in range(n):
         canvas = Image.new("RGB", (tile_w * len(clips), tile_h + 2 * band), "white")
         draw = ImageDraw.Draw(canvas)
-        for j, (label, frames, shown) in enumerate(clips):
-            canvas.paste(frames[min(i, shown - 1)], (j * tile_w, band))
+        for j, (label, frames) in enumerate(clips):
+            k = min(i, len(frames) - 1)  # an ended episode holds its last frame
+            canvas.paste(frames[k], (j * tile_w, band))
             draw.text((j * tile_w + 4, band * 0.2), label, fill="black", font=font)
-            when = f"t = {min(i, shown - 1) / fps:.1f} s" + (" (ended)" if i >= shown else "")
-            draw.text((j * tile_w + 4, band + tile_h + band * 0.2), when, fill="firebrick" if i >= shown else "black", font=font)
+            when = f"t = {k / fps:.1f} s" + (" (ended)" if k < i else "")
+            draw.text((j * tile_w + 4, band + tile_h + band * 0.2), when, fill="firebrick" if k < i else "black", font=font)
         sheet.append(canvas)
     picked = sheet[:: max(1, len(sheet) // 16)] + sheet[-1:]  # one palette, from frames spread over the whole animation
     montage = Image.new("RGB", (sheet[0].width, sheet[0].height * len(picked)))
     for k, frame in enumerate(picked):
         montage.paste(frame, (0, k * sheet[0].height))
     palette = montage.quantize(colors=128, method=Image.Quantize.MEDIANCUT)
-    frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in sheet]
+    gif = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in sheet]
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0, optimize=True)
-    return len(frames)
+    gif[0].save(path, save_all=True, append_images=gif[1:], duration=int(round(1000 / fps)), loop=0, optimize=True)
+    return len(gif)
 
 
 def dataset_report(folder: str, out: str):

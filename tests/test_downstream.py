@@ -292,11 +292,10 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "200",
             "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--no-sensor-failure", "--no-dynamics-change",
             "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
-    env = {}
-    whole, _ = run_downstream_dir(script, tmp_path / "whole", argv, env)
+    whole, _ = run_downstream_dir(script, tmp_path / "whole", argv)
     (tmp_path / "killed").mkdir()
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path / "killed", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **env))
+                            env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
     deadline = time.time() + 300
     while not list((tmp_path / "killed").glob("runs/*/training_seed2.pt")) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
@@ -310,7 +309,7 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     config = json.load(open(run_dir / "config.json"))
     del config["args"]["video_settings"]  # as a run written before that option existed: it had the default, and resumes
     json.dump(config, open(run_dir / "config.json", "w"))
-    resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed", env=env)
+    resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "seed 1: kept" in resumed.stdout and "seed 2: resumed at step" in resumed.stdout
     out = json.load(open(run_dir / "scores.json"))
@@ -318,9 +317,9 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     assert not list(run_dir.glob("training_seed*.pt"))  # a finished seed leaves its policy, not its training state
 
 
-def run_downstream_dir(script, folder, argv, env):
+def run_downstream_dir(script, folder, argv):
     folder.mkdir()
-    proc = run_script(script, *argv, cwd=folder, env=env)
+    proc = run_script(script, *argv, cwd=folder)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (folder / "runs").iterdir()
     return json.load(open(run_dir / "scores.json")), run_dir
