@@ -189,6 +189,8 @@ def split_episodes(dones, t0: int):
 if __name__ == "__main__":
     args = tyro.cli(Args)
     domains = check_args(args)
+    if args.capture_video:  # before anything is written, and before Brax imports MuJoCo (which reads MUJOCO_GL once)
+        renderer_check()
 
     import brax
     import flax.linen as nn
@@ -198,8 +200,6 @@ if __name__ == "__main__":
     from brax import envs
     from tqdm import tqdm
 
-    if args.capture_video:  # before anything is written: a clear error where no renderer can start
-        renderer_check()
     run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, run_name)
     os.makedirs(run_dir, exist_ok=True)

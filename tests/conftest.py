@@ -63,4 +63,5 @@ def synthetic_data(tmp_path_factory):
 
 def run_script(script, *argv, cwd, env=None, timeout=600):
     full_env = dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {}))
+    full_env = {k: v for k, v in full_env.items() if v is not None}  # env={"NAME": None}: the script runs without NAME
     return subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env)

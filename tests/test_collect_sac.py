@@ -10,15 +10,14 @@ import time
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # --capture-video, headless
-
 from collect_sac import clearly_above, select_latest, split_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def run_script(*argv, cwd=ROOT):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, capture_output=True, text=True, timeout=900)
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # --capture-video renders through the script's own default (EGL)
+    return subprocess.run([sys.executable, os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, capture_output=True, text=True, timeout=900, env=env)
 
 
 def test_select_latest_keeps_the_newest_episodes_covering_the_fraction():

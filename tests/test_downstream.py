@@ -158,7 +158,8 @@ def tiny_checkpoint(synthetic_data, tmp_path_factory):
 
 def run_downstream(script, tmp_path, synthetic_data, *argv):
     proc = run_script(script, "--domain", "hopper", "--data-dir", str(synthetic_data), *FAST, *argv, cwd=tmp_path,
-                      env={"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})
+                      env={"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                           "MUJOCO_GL": None})  # --capture-video renders through the script's own default (EGL)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = [d for d in (tmp_path / "runs").iterdir() if "downstream" in d.name]
     return run_dir, json.load(open(run_dir / "scores.json"))
