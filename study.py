@@ -199,6 +199,14 @@ def downstream_step(runs_dir: str, exp_name: str, cmd: list):
     return cmd, "todo"
 
 
+def seeds_done(cmd: list) -> str:
+    """' (2 of 3 seeds done)' for a partial downstream step (the seed<k>.json its run wrote), else ''."""
+    if "--seeds" not in cmd or "--resume" not in cmd or not os.path.isdir(run := cmd[cmd.index("--resume") + 1]):
+        return ""
+    done = glob.glob(os.path.join(run, "seed[0-9]*.json"))
+    return f" ({len(done)} of {cmd[cmd.index('--seeds') + 1]} seeds done)"
+
+
 def pretrain_state(run_dir):
     """'done', 'partial' (a checkpoint to resume) or 'todo'."""
     if run_dir is None or not os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
@@ -356,7 +364,7 @@ if __name__ == "__main__":
     for i, step in enumerate(steps, 1):
         name, state, needs = step.name, step.state, step.needs
         cmd = job_command(step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0)  # what the step's job really runs
-        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}" + (f"\n          {' '.join(cmd[1:])}" if args.dry_run and state != "done" else "")
+        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}{seeds_done(step.command)}" + (f"\n          {' '.join(cmd[1:])}" if args.dry_run and state != "done" else "")
               + (f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}" if args.dry_run and needs and state != "done" else ""))
     if args.dry_run:
         sys.exit(0)

@@ -62,12 +62,17 @@ def test_dry_run_lists_and_skips(tmp_path):
     (stale / "scores.json").write_text("{}")
     cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
     assert state == "todo" and "--resume" not in cmd
+    last = runs / "hopper__study-bc-c-bert-all-last-layer__c-bert-last-layer__1__127"  # a partial run with one seed of three done
+    last.mkdir()
+    (last / "config.json").write_text(json.dumps({"args": {"num_steps": study.BC_STEPS}}))
+    (last / "seed1.json").write_text("{}")
     budget = fake_pretrain(runs, "study-budget-c-bert", 2500, 2500)
     assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
     assert {st.name: st.command for st in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "22 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all" in proc.stdout
+    assert "22 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
+    assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
     gpus = run_script("study.py", "--runs-dir", str(runs), "--dry-run", "--launcher", "submitit", "--pretrain.gpus", "4", cwd=tmp_path)
     assert gpus.returncode == 0, gpus.stderr
     import re
