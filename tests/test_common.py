@@ -254,7 +254,8 @@ def test_one_query_in_the_last_block_gives_that_position_of_the_full_output(caus
     assert one.shape == (B, model.cfg.n_embd)
     torch.testing.assert_close(one, full[torch.arange(B), query], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(model.top(model.trunk(tokens, comps, valid, causal), valid, causal), full)
-    one.sum().backward()
+    # not one.sum(): the final LayerNorm's rows sum to a constant (zero at init), so that gradient is zero up to rounding
+    (one * torch.randn_like(one)).sum().backward()
     assert model.blocks[0].attn.qkv.weight.grad.abs().sum() > 0
 
 
