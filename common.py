@@ -329,35 +329,59 @@ class TransformerConfig:
     modality_head_dim: int = 32  # ModalityTransformer only: features per component before the bin layer
 
 
-def rotary(x, base: float):
-    """Rotate (B, H, T, hd) queries or keys by their sequence position (RoPE, half-split form)."""
-    T, hd = x.shape[-2], x.shape[-1]
-    inv_freq = 1.0 / base ** (torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd)
-    angles = torch.arange(T, device=x.device, dtype=torch.float32)[:, None] * inv_freq  # (T, hd/2)
-    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
-    x1, x2 = x[..., : hd // 2], x[..., hd // 2 :]
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], -1)
+def rotary_tables(T: int, n_head: int, head_dim: int, base: float, device):
+    """cos and signed sin of the rotary angles of positions 0..T-1, (T, 2 n_embd) each, laid out like the queries' and keys' features side
+    by side (in a head, features i and i + head_dim / 2 share an angle). Made once per forward, for every layer."""
+    inv_freq = 1.0 / base ** (torch.arange(0, head_dim, 2, device=device, dtype=torch.float32) / head_dim)
+    angles = torch.arange(T, device=device, dtype=torch.float32)[:, None] * inv_freq  # (T, head_dim / 2)
+    cos, sin = angles.cos(), angles.sin()
+    return torch.cat([cos, cos], -1).repeat(1, 2 * n_head), torch.cat([-sin, sin], -1).repeat(1, 2 * n_head)
+
+
+class Rotary(torch.autograd.Function):
+    """RoPE (half-split form) on queries and keys side by side, (B, T, 2 n_embd): (x1, x2) -> (x1 cos - x2 sin, x2 cos + x1 sin) in each
+    head. One autograd node where slices, products and a cat made a chain of copies (a fifth of a CPU training
+    step before, benchmarks/RESULTS.md); the gradient of a rotation is the rotation by the opposite angle."""
+
+    @staticmethod
+    def rotate(x, cos, sin, half: int):
+        out = x * cos
+        o, xs, s = out.unflatten(-1, (-1, 2, half)), x.unflatten(-1, (-1, 2, half)), sin.unflatten(-1, (-1, 2, half))
+        o[..., 0, :].addcmul_(xs[..., 1, :], s[..., 0, :])  # x1 cos - x2 sin
+        o[..., 1, :].addcmul_(xs[..., 0, :], s[..., 1, :])  # x2 cos + x1 sin
+        return out
+
+    @staticmethod
+    def forward(ctx, x, cos, sin, half: int):
+        ctx.save_for_backward(cos, sin)
+        ctx.half = half
+        return Rotary.rotate(x, cos, sin, half)
+
+    @staticmethod
+    def backward(ctx, grad):
+        cos, sin = ctx.saved_tensors
+        return Rotary.rotate(grad, cos, -sin, ctx.half), None, None, None
 
 
 class SelfAttention(nn.Module):
     def __init__(self, cfg: TransformerConfig):
         super().__init__()
         assert cfg.n_embd % cfg.n_head == 0
-        self.n_head, self.dropout, self.rope_base = cfg.n_head, cfg.dropout, cfg.rope_base
+        self.n_head, self.dropout = cfg.n_head, cfg.dropout
         self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
         self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
 
-    def forward(self, x, attn_mask, causal, query=None):
+    def forward(self, x, attn_mask, causal, rope, query=None):
         B, T, D = x.shape
-        q, k, v = self.qkv(x).view(B, T, 3, self.n_head, D // self.n_head).permute(2, 0, 3, 1, 4)  # (B, H, T, hd)
-        q, k = rotary(q, self.rope_base), rotary(k, self.rope_base)
-        if query is not None:  # one query per sequence, at position query[b]: its row of the mask
-            rows = torch.arange(B, device=x.device)
-            q = q[rows, :, query][:, :, None]  # (B, H, 1, hd)
-            if attn_mask is not None:
-                attn_mask = attn_mask[rows, :, query][:, :, None]  # (B, 1, 1, T)
-            elif causal:
-                attn_mask = (torch.arange(T, device=x.device) <= query[:, None])[:, None, None, :]
+        H, hd = self.n_head, D // self.n_head
+        qk, v = self.qkv(x).split([2 * D, D], -1)
+        q, k = Rotary.apply(qk, *(t.to(x.dtype) for t in rope), hd // 2).view(B, T, 2, H, hd).unbind(2)
+        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.view(B, T, H, hd).transpose(1, 2)  # (B, H, T, hd) views: no copies
+        if query is not None:  # one query per sequence, at position query[b]
+            q = q[torch.arange(B, device=x.device), :, query][:, :, None]  # (B, H, 1, hd)
+            if causal:  # the keys up to the query
+                before = (torch.arange(T, device=x.device) <= query[:, None])[:, None, None, :]
+                attn_mask = before if attn_mask is None else attn_mask & before
             causal, T = False, 1
         drop = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=drop, is_causal=causal and attn_mask is None)
@@ -372,12 +396,12 @@ class Block(nn.Module):
         hidden = cfg.mlp_ratio * cfg.n_embd
         self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, hidden), nn.GELU(), nn.Linear(hidden, cfg.n_embd), nn.Dropout(cfg.dropout))
 
-    def forward(self, x, attn_mask, causal, query=None):
+    def forward(self, x, attn_mask, causal, rope, query=None):
         """(B, T, D) -> (B, T, D); with `query` (B,), only position query[b] of each sequence: (B, D)."""
         if query is None:
-            x = x + self.attn(self.ln1(x), attn_mask, causal)
+            x = x + self.attn(self.ln1(x), attn_mask, causal, rope)
             return x + self.mlp(self.ln2(x))
-        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(self.ln1(x), attn_mask, causal, query)  # (B, 1, D)
+        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(self.ln1(x), attn_mask, causal, rope, query)  # (B, 1, D)
         return (x_q + self.mlp(self.ln2(x_q)))[:, 0]
 
 
@@ -422,15 +446,16 @@ class Transformer(nn.Module):
 
     @staticmethod
     def attention_mask(valid, causal: bool):
-        """(B, 1, T, T) real keys only, causal if asked, or None where every token is real (SDPA's own causal flag then)."""
+        """The keys a query may see beyond SDPA's causal flag: (B, 1, 1, T) real keys, or None where that adds nothing. Windows are
+        right-padded with a real first token (the layout of `cut_windows` and `cut_step_windows`), so a real query's earlier keys are
+        all real (causal: no mask) and no query is left without a key; padded positions' outputs are never read."""
         # on the GPU the mask is always built: asking whether every token is real would stall the host
-        if valid is None or (not valid.is_cuda and bool(valid.all())):
+        if causal or valid is None or (not valid.is_cuda and bool(valid.all())):
             return None
-        B, T = valid.shape
-        allowed = valid[:, None, None, :].expand(B, 1, T, T)
-        if causal:
-            allowed = allowed & torch.ones(T, T, dtype=torch.bool, device=valid.device).tril()
-        return allowed | torch.eye(T, dtype=torch.bool, device=valid.device)  # every query sees itself: a padded row is never empty (NaN)
+        return valid[:, None, None, :]
+
+    def rotary(self, T: int, device):
+        return rotary_tables(T, self.cfg.n_head, self.cfg.n_embd // self.cfg.n_head, self.cfg.rope_base, device)
 
     def trunk(self, tokens=None, components=None, valid=None, causal: bool = False, embeddings=None):
         """Hidden states (B, T, n_embd) entering the last block."""
@@ -441,16 +466,46 @@ class Transformer(nn.Module):
             x = x + self.comp_emb(components)
         attn_mask = self.attention_mask(valid, causal)
         x = self.drop(x)
+        rope = self.rotary(x.shape[1], x.device)
         for block in self.blocks[:-1]:
-            x = block(x, attn_mask, causal)
+            x = block(x, attn_mask, causal, rope)
         return x
 
     def top(self, x, valid=None, causal: bool = False, query=None):
         """The last block and the final LayerNorm on `trunk`'s hidden states: (B, T, n_embd), or (B, n_embd) at `query`."""
-        return self.ln_f(self.blocks[-1](x, self.attention_mask(valid, causal), causal, query))
+        return self.ln_f(self.blocks[-1](x, self.attention_mask(valid, causal), causal, self.rotary(x.shape[1], x.device), query))
 
     def logits(self, hidden):
         return self.head(hidden)  # (B, T, num_bins)
+
+
+class BinCrossEntropy(torch.autograd.Function):
+    """F.cross_entropy's mean over (N, num_bins) logits and (N,) target bins, with its gradient, (softmax - one-hot) / N, made in one
+    pass over the saved log-probabilities, in their memory: PyTorch's builds a one-hot of zeros and runs log_softmax's backward into
+    new memory, twice the time of this on a CPU (benchmarks/RESULTS.md, "Against peers"). Every pre-training objective scores its
+    predicted bins with it."""
+
+    @staticmethod
+    def forward(ctx, logits, targets):
+        log_probs = torch.log_softmax(logits, -1)
+        ctx.save_for_backward(log_probs, targets)
+        ctx.spent = False
+        return -log_probs.gather(1, targets[:, None]).mean()
+
+    @staticmethod
+    def backward(ctx, grad):
+        if ctx.spent:  # the log-probabilities became the gradient
+            raise RuntimeError("bin_cross_entropy: a second backward through the same loss (retain_graph) is not supported")
+        ctx.spent = True
+        log_probs, targets = ctx.saved_tensors
+        g = log_probs.exp_()
+        g[torch.arange(len(targets), device=g.device), targets] -= 1
+        return g.mul_(grad / len(targets)), None
+
+
+def bin_cross_entropy(logits, targets):
+    """Mean cross-entropy of (N, num_bins) logits against (N,) bins, equal to F.cross_entropy (tested), faster to train with."""
+    return BinCrossEntropy.apply(logits, targets)
 
 
 class ModalityTransformer(nn.Module):

@@ -272,7 +272,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
-                loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
+                loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)

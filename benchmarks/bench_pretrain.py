@@ -82,7 +82,7 @@ for name in cli.scripts.split(","):
         batch = module.sample_batch(data, "train", args.batch_size, tokenizer, args, gen)
         with torch.autocast("cuda", torch.bfloat16, enabled=device == "cuda"):
             terms = module.objective(model, batch, 0.5, tokenizer, args, gen)
-            loss = sum(F.cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
+            loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
@@ -98,7 +98,7 @@ for name in cli.scripts.split(","):
             else:  # every real position predicted
                 hidden = model(fixed["tokens"], fixed["components"], fixed["valid"])
                 logits, targets = model.logits(hidden[fixed["valid"]]), fixed["tokens"][fixed["valid"]].clamp(max=tokenizer.num_bins - 1)
-            loss = F.cross_entropy(logits.float(), targets)
+            loss = common.bin_cross_entropy(logits.float(), targets)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)

@@ -259,6 +259,73 @@ def test_one_query_in_the_last_block_gives_that_position_of_the_full_output(caus
     assert model.blocks[0].attn.qkv.weight.grad.abs().sum() > 0
 
 
+def reference_forward(model, tokens, components, valid, causal):
+    """The transformer as it was written before its CPU speed-ups (issue 39): rotary tables made per layer for queries and keys apart, the
+    half-split rotation by slices and a cat, a (B, 1, T, T) mask with the diagonal, and the plain head; the same weights."""
+    def rotary(x):
+        T, hd = x.shape[-2], x.shape[-1]
+        inv_freq = 1.0 / model.cfg.rope_base ** (torch.arange(0, hd, 2, dtype=torch.float32) / hd)
+        angles = torch.arange(T, dtype=torch.float32)[:, None] * inv_freq
+        x1, x2 = x[..., : hd // 2], x[..., hd // 2 :]
+        return torch.cat([x1 * angles.cos() - x2 * angles.sin(), x1 * angles.sin() + x2 * angles.cos()], -1)
+
+    B, T = tokens.shape
+    allowed = valid[:, None, None, :].expand(B, 1, T, T)
+    if causal:
+        allowed = allowed & torch.ones(T, T, dtype=torch.bool).tril()
+    allowed = allowed | torch.eye(T, dtype=torch.bool)
+    x = model.tok_emb(tokens) + model.comp_emb(components)
+    for block in model.blocks:
+        attn, h = block.attn, block.ln1(x)
+        q, k, v = attn.qkv(h).view(B, T, 3, attn.n_head, -1).permute(2, 0, 3, 1, 4)
+        y = torch.nn.functional.scaled_dot_product_attention(rotary(q), rotary(k), v, attn_mask=allowed)
+        x = x + attn.proj(y.transpose(1, 2).reshape(B, T, -1))
+        x = x + block.mlp(block.ln2(x))
+    return model.ln_f(x)
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_speed_ups_keep_the_maths(causal):
+    """Same weights, same real positions: outputs, one-query outputs and every gradient equal the implementation before the speed-ups."""
+    model, (tokens, comps) = small_model(), random_batch(B=4)
+    model.train()
+    valid = torch.ones_like(tokens, dtype=torch.bool)
+    valid[1, 9:], valid[3, 1:] = False, False  # right-padded windows, one with its first token alone
+    targets = torch.randint(0, 1024, tokens.shape)
+    weights = torch.randn(*tokens.shape, model.cfg.n_embd)
+    grads = []
+    for forward in (lambda: model(tokens, comps, valid, causal), lambda: reference_forward(model, tokens, comps, valid, causal)):
+        model.zero_grad()
+        hidden = forward()
+        loss = torch.nn.functional.cross_entropy(model.logits(hidden[valid]), targets[valid]) + (hidden * weights)[valid].sum()
+        loss.backward()
+        grads.append((hidden[valid].detach(), {n: p.grad.clone() for n, p in model.named_parameters()}))
+    (new, new_grads), (old, old_grads) = grads
+    torch.testing.assert_close(new, old, rtol=1e-5, atol=1e-5)
+    for name in old_grads:
+        torch.testing.assert_close(new_grads[name], old_grads[name], rtol=1e-4, atol=1e-5, msg=name)
+    query = valid.sum(1) - 1
+    with torch.no_grad():
+        torch.testing.assert_close(model(tokens, comps, valid, causal, query=query), old[torch.cumsum(valid.sum(1), 0) - 1], rtol=1e-5, atol=1e-5)
+
+
+def test_bin_cross_entropy_equals_pytorchs():
+    logits = torch.randn(50, 1024, dtype=torch.float64, requires_grad=True)
+    targets = torch.randint(0, 1024, (50,))
+    ours = common.bin_cross_entropy(logits, targets)
+    (ours * 3).backward()
+    grad = logits.grad.clone()
+    logits.grad = None
+    theirs = torch.nn.functional.cross_entropy(logits, targets)
+    (theirs * 3).backward()
+    torch.testing.assert_close(ours, theirs)
+    torch.testing.assert_close(grad, logits.grad)
+    loss = common.bin_cross_entropy(logits, targets)
+    loss.backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="second backward"):
+        loss.backward()
+
+
 def test_component_embedding_and_embeddings_input():
     model, (tokens, comps) = small_model(), random_batch()
     with torch.no_grad():
