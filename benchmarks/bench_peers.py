@@ -41,7 +41,16 @@ p.add_argument("--batch-size", type=int, default=64)
 p.add_argument("--context-len", type=int, default=128)
 p.add_argument("--act-dim", type=int, default=3)
 p.add_argument("--peers", default="ours,torch,hf-bert", help="which implementations to time")
+p.add_argument("--before", default=None, help="also time the common.py at this path as 'before' (e.g. `git show 0b9d96e:common.py > /tmp/before.py`), "
+               "with F.cross_entropy as its scripts had it")
 cli = p.parse_args()
+if cli.before:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("common_before", cli.before)
+    before = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(before)
+    cli.peers = "before," + cli.peers
 B, T, D, L, H, BINS = cli.batch_size, cli.context_len, cli.n_embd, cli.n_layer, cli.n_head, 1024
 cfg = common.TransformerConfig(n_layer=L, n_head=H, n_embd=D, context_len=T)
 
@@ -95,13 +104,14 @@ class HFPeer(nn.Module):
 
 def make(name):
     torch.manual_seed(0)
-    model = {"ours": lambda: common.Transformer(cfg), "torch": TorchPeer, "hf-bert": HFPeer}[name]()
+    model = {"ours": lambda: common.Transformer(cfg), "before": lambda: before.Transformer(before.TransformerConfig(**vars(cfg))), "torch": TorchPeer,
+             "hf-bert": HFPeer}[name]()
     head = nn.Sequential(nn.Linear(D, 512), nn.GELU(), nn.Linear(512, cli.act_dim))
     return model, head, torch.optim.AdamW([*model.parameters(), *head.parameters()], lr=3e-4)
 
 
 def hidden_states(name, model, query_only):
-    if name == "ours":
+    if name in ("ours", "before"):
         return model(tokens, components, valid, query=query if query_only else None)
     h = model.hidden(tokens, components, valid) if name == "hf-bert" else model(tokens, components, valid)
     return h[torch.arange(B), query] if query_only else h
