@@ -29,6 +29,10 @@ from tqdm import tqdm
 
 import common
 
+# torch and JAX share the device here (the policy and the Brax rollouts): JAX must not preallocate 75% of a GPU at its first operation
+# (JAX's "GPU memory allocation"); set before anything imports jax, unless the user set it
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
 
 @dataclass
 class Args:

@@ -58,6 +58,9 @@ class Args:
     """seed of the bootstrap"""
     exp_prefix: str = ""
     """only runs whose configured --exp-name starts with this (study.py: "study-"); empty: every run"""
+    run_dirs: tuple[str, ...] = ()
+    """only the runs in these folders (study.py: the runs its plan's steps were recognised in, so a run the plan no longer asks for, such
+    as one on an earlier pre-training budget, stays out); empty: every run under --runs"""
     bc_budget: str = "study-bc-budget-"
     """runs whose --exp-name starts with this are downstream budget curves (study.py's bc-budget task): their held-out curves
     go to bc_budget.png and its table, their scores to no other table or figure"""
@@ -79,13 +82,17 @@ class Args:
     """each tile's size relative to its video (a 240 x 320 video: 120 x 160)"""
 
 
-def load_runs(root: str, exp_prefix: str = ""):
+def load_runs(root: str, exp_prefix: str = "", run_dirs=()):
     """(downstream score rows, zero-shot results): one row per (run, task, variant, seed) with its held-out
     (open-loop) action error and curve, and rows of the references each run measured beside its policies
     (method 'zero-action', 'dataset-mean-action', and 'dataset-return': the dataset's mean return,
     normalised like a score)."""
     rows, zeroshot, n_runs = [], [], 0
+    keep = {os.path.abspath(d) for d in run_dirs}
+    wanted = lambda path: not keep or os.path.abspath(os.path.dirname(path)) in keep  # noqa: E731
     for path in sorted(glob.glob(os.path.join(root, "**", "scores.json"), recursive=True)):
+        if not wanted(path):
+            continue
         run = json.load(open(path))
         if not run.get("args", {}).get("exp_name", "").startswith(exp_prefix):
             continue
@@ -111,6 +118,8 @@ def load_runs(root: str, exp_prefix: str = ""):
             score = (run["dataset_mean_return"] - run["random_return"]) / (run["expert_return"] - run["random_return"])
             rows.append(row("dataset-return", "standard", "standard", n_runs, score))
     for path in sorted(glob.glob(os.path.join(root, "**", "zeroshot.json"), recursive=True)):
+        if not wanted(path):
+            continue
         z = json.load(open(path))
         if z.get("args", {}).get("exp_name", "").startswith(exp_prefix):
             zeroshot.append(z)
@@ -648,7 +657,7 @@ if __name__ == "__main__":
             f.write(md)
         print(md + f"-> {os.path.join(args.out, 'datasets.md')}, {os.path.join(args.out, 'learning_curves.png')}")
         raise SystemExit(0)
-    rows, zeroshot = load_runs(args.runs, args.exp_prefix)
+    rows, zeroshot = load_runs(args.runs, args.exp_prefix, args.run_dirs)
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
     kind = ["budget" if args.bc_budget and r["exp_name"].startswith(args.bc_budget) else "recipe" if args.recipe and r["exp_name"].startswith(args.recipe)

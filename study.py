@@ -12,6 +12,7 @@ independent steps run at the same time.
     python study.py --launcher submitit --slurm-partition gpu --scale paper --data-dir data/paper
 """
 
+import functools
 import glob
 import json
 import math
@@ -71,18 +72,21 @@ class Args:
     """domains of the downstream tasks and single-domain pre-training (paper: all four)"""
     data_dir: str = "data/demo"
     """datasets for every step"""
-    runs_dir: str = "study_runs"
-    """where every step writes its run folder (each script's --runs-dir); the demo study's small outputs are kept in the repository"""
-    report_dir: str = "report"
-    """where the report goes"""
+    runs_dir: str | None = None
+    """where every step writes its run folder (each script's --runs-dir); default: study_runs (demo scale: its small outputs are kept in the
+    repository), study_runs_<scale> for the other scales, so that scales never share a run"""
+    report_dir: str | None = None
+    """where the report goes; default: report (demo scale), report_<scale> for the other scales"""
     objectives: str = "c-gpt,c-bert,mtm"
     """pre-training objectives to include, comma-separated (the paper's c-gpt, c-bert, c-mtm, c-smart, mtm, smart, or the OBJECTIVE of any other
     pasta_*.py beside study.py), or all (default: the three the study fine-tunes: component level causal and bidirectional, modality level)"""
-    tasks: str = "pretrain,zeroshot,bc,td3bc,bc-budget,recipe"
-    """parts of the study to include (the report always runs last). bc: C-BERT fully fine-tuned, last-layer and probed, no pre-training,
-    every other objective fully fine-tuned, the raw MLP; td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training,
-    one seed at twice the study's BC steps (is the study's budget flat?); recipe: the fully fine-tuned C-BERT under each fine-tuning recipe at
-    equal steps (the choice of the study's recipe). Not by default: budget (one longer C-GPT and C-BERT pre-training each, its kept checkpoints
+    tasks: str = "pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget"
+    """parts of the study to include (the report always runs last). pretrain-budget: the pre-training budget curve, C-BERT pre-trained at each of
+    the scale's `curve` epochs (the last only if the two before it are not flat), each evaluated zero-shot and fully fine-tuned (BC, seed 1);
+    bc: C-BERT fully fine-tuned, last-layer and probed, no pre-training, every other objective fully fine-tuned, the raw MLP (at its own budget
+    and at the transformers'); td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training, one seed at twice the
+    study's BC steps (is the study's budget flat?). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
+    steps: how the study's recipe was chosen, docs/results-history.md), budget (one longer C-GPT and C-BERT pre-training each, its kept checkpoints
     evaluated zero-shot), single-domain (C-BERT pre-trained on each downstream domain alone, fully fine-tuned: Table 2), controls (a probe
     on C-BERT's architecture with random weights)"""
     dry_run: bool = False
@@ -133,8 +137,13 @@ BUDGETS = {
                               "--val-samples", "512", "--save-model", *BC_RECIPE],
                  "bc trained": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
                                 str(BC_STEPS // 30), "--val-samples", "512", "--save-model", *BC_RECIPE],
+                 "bc mlp equal budget": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
+                                         str(BC_STEPS // 30), "--save-model"],  # the MLP's recipe at the transformers' steps and batch
                  "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "8"],
                  "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+             "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8
+             "curve-bc": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--val-interval", str(BC_STEPS // 30),
+                          "--val-samples", "512", "--save-model", *BC_RECIPE],  # "bc trained", seed 1
              "bc-budget": ["--num-steps", str(2 * BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--no-sensor-failure",
                            "--no-dynamics-change", "--val-interval", str(BC_STEPS // 15), "--val-samples", "512", *BC_RECIPE],
              "recipe": (["--num-steps", "1500", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "8", "--no-sensor-failure", "--no-dynamics-change",
@@ -145,7 +154,7 @@ BUDGETS = {
                              for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")},
               "bc-budget": ["--num-steps", "160000", "--batch-size", "1024", "--seeds", "1", "--num-eval-envs", "256", "--no-sensor-failure",
                             "--no-dynamics-change", "--val-interval", "2000"],  # twice the paper's BC steps
-              "recipe": None},  # None: not run (the paper's BC recipe is given)
+              "recipe": None, "curve": None},  # None: not run (the paper's BC recipe is given; its pre-training budget too)
     "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
                            "--wandb-mode", "disabled"],
               "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2),
@@ -154,7 +163,9 @@ BUDGETS = {
               "bc-budget": ["--num-steps", "10", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
                             "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"],
               "recipe": (["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
-                          "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"], {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")})},
+                          "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"], {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")}),
+              "curve": (0.05, 0.1), "curve-bc": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "1", "--episode-length", "20",
+                                                 "--wandb-mode", "disabled"]},
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
 
 
@@ -174,24 +185,107 @@ def matched_epochs(data_dir: str, domain: str, epochs: float) -> float:
 
 
 def find_run(runs_dir: str, exp_name: str):
-    found = sorted(glob.glob(os.path.join(runs_dir, f"*__{exp_name}__*")))
+    """The latest run folder named for `exp_name` (its name says nothing of how it was made: see `match_run`)."""
+    found = sorted(glob.glob(os.path.join(runs_dir, f"*__{exp_name}__*")), key=lambda p: (p.rsplit("__", 1)[-1], p))
     return found[-1] if found else None
 
 
-def output_state(runs_dir: str, exp_name: str, output: str) -> str:
-    """'done' when the latest run of `exp_name` wrote `output` (scores.json, zeroshot.json), else 'todo'."""
-    run = find_run(runs_dir, exp_name)
-    return "done" if run and os.path.exists(os.path.join(run, output)) else "todo"
+IGNORED = {"exp_name", "runs_dir", "resume", "wandb_mode", "wandb_project", "wandb_entity", "compile", "cache_gb", "save_interval"}  # change no result
 
 
-def downstream_step(runs_dir: str, exp_name: str, cmd: list):
-    """(command, state) of a BC / TD3-BC step: 'partial' (resumed with --resume) when its latest run started and did not finish.
-    A run of other --num-steps (made before the study's budget changed) is not the step's: a new run is planned."""
-    run = find_run(runs_dir, exp_name)
-    if run and os.path.exists(os.path.join(run, "config.json")) and "--num-steps" in cmd:
-        steps = json.load(open(os.path.join(run, "config.json"))).get("args", {}).get("num_steps")
-        if steps is not None and str(steps) != cmd[cmd.index("--num-steps") + 1]:
-            run = None
+@functools.lru_cache(maxsize=None)
+def script_defaults(path: str) -> dict:
+    """The literal defaults of a script's `Args` fields (read, not imported)."""
+    import ast
+
+    for node in ast.parse(open(path).read()).body:
+        if isinstance(node, ast.ClassDef) and node.name == "Args":
+            out = {}
+            for item in node.body:
+                if isinstance(item, ast.AnnAssign) and item.value is not None:
+                    try:
+                        out[item.target.id] = ast.literal_eval(item.value)
+                    except ValueError:
+                        pass  # not a literal (exp_name: the script's file name)
+            return out
+    return {}
+
+
+def command_args(cmd: list) -> dict:
+    """The Args a step's command line asks for: the script's defaults, then its flags (tyro's: --num-steps 5, --save-model,
+    --no-sensor-failure, --adam-betas 0.9 0.95). Values stay strings; `same` compares them with a run's recorded ones."""
+    defaults = script_defaults(cmd[1])
+    out, i = dict(defaults), 2
+    while i < len(cmd):
+        name, values = cmd[i][2:].replace("-", "_"), []
+        i += 1
+        while i < len(cmd) and not cmd[i].startswith("--"):
+            values.append(cmd[i])
+            i += 1
+        if not values:  # a boolean flag
+            name, values = (name[3:], False) if name.startswith("no_") and name[3:] in defaults else (name, True)
+        out[name] = values if isinstance(values, bool) or len(values) > 1 or isinstance(defaults.get(name), tuple) else values[0]
+    return out
+
+
+def same(a, b) -> bool:
+    """A planned value (a string from the command, or a default) against a recorded one (JSON): numbers as numbers, paths as paths."""
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        a, b = (list(x) if isinstance(x, (list, tuple)) else [x] for x in (a, b))
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None:
+        return str(a) == str(b)
+    try:
+        return math.isclose(float(a), float(b), rel_tol=1e-9)
+    except (TypeError, ValueError):
+        return os.path.abspath(str(a)) == os.path.abspath(str(b)) if "/" in str(a) + str(b) else str(a) == str(b)
+
+
+def run_record(run: str):
+    """What a run recorded of itself: config.json (pre-training, BC, TD3-BC) or zeroshot.json; None if neither."""
+    for name in ("config.json", "zeroshot.json"):
+        if os.path.exists(path := os.path.join(run, name)):
+            try:
+                return json.load(open(path))
+            except json.JSONDecodeError:
+                return None
+    return None
+
+
+def first_difference(run: str, cmd: list, ignore=()):
+    """None when `run` was made by the command `cmd` asks for (same script, same Args but bookkeeping), else the first difference
+    as a phrase. A field the run predates counts as its default; no pre-training reads only the architecture from its checkpoint."""
+    record = run_record(run)
+    if record is None or "args" not in record:
+        return "it recorded no config"
+    script_there = (record.get("command") or "").split(" ")[0]
+    if script_there and os.path.basename(script_there) != os.path.basename(cmd[1]):
+        return f"it ran {os.path.basename(script_there)}, the plan runs {os.path.basename(cmd[1])}"
+    recorded, defaults = record["args"], dict(script_defaults(cmd[1]))
+    for key, want in command_args(cmd).items():
+        if key in IGNORED or key in ignore:
+            continue
+        have = recorded.get(key, defaults.get(key))
+        if key not in recorded and key not in defaults:
+            return f"it has no {key} (the plan asks for {want})"
+        if not same(want, have):
+            return f"{key} is {have} there, {want if not isinstance(want, list) else ' '.join(want)} in the plan"
+    return None
+
+
+def match_run(runs_dir: str, exp_name: str, cmd: list, ignore=()):
+    """(run, note): the latest run in `runs_dir` made by the command `cmd` asks for, whatever its name, and '' (or None); when none is
+    but a run of `exp_name` exists, (None, the one line that says why that run is stale)."""
+    runs = sorted(glob.glob(os.path.join(runs_dir, "*__*__*")), key=lambda p: (p.rsplit("__", 1)[-1], p))
+    for run in reversed(runs):
+        if first_difference(run, cmd, ignore) is None:
+            return run, ""
+    named = find_run(runs_dir, exp_name)
+    return None, (f"stale: {os.path.basename(named)} was made differently ({first_difference(named, cmd, ignore)}); a new run is planned" if named else "")
+
+
+def downstream_step(run, cmd: list):
+    """(command, state) of a BC / TD3-BC step on its matched run: 'partial' (resumed with --resume) when it started and did not finish."""
     if run and os.path.exists(os.path.join(run, "scores.json")):
         return cmd, "done"
     if run and os.path.exists(os.path.join(run, "config.json")):
@@ -218,56 +312,136 @@ def pretrain_state(run_dir):
 
 class Step(NamedTuple):
     """One step of the study: its `name` (its id: `needs` and the launchers' records refer to it), the command line, its state
-    ('done', 'partial', 'todo' or 'always'), the names of the steps it needs done first, and its `stage` (pretrain, zeroshot,
-    downstream or report: which resources a job of it gets)."""
+    ('done', 'partial', 'todo' or 'always'), the names of the steps it needs done first, its `stage` (pretrain, zeroshot,
+    downstream or report: which resources a job of it gets), the run folder made by its command (None before there is one),
+    and a `note` (why a run of its name is not used: stale)."""
 
     name: str
     command: list
     state: str
     needs: list
     stage: str
+    run: str | None = None
+    note: str = ""
+
+
+def tag(epochs) -> str:
+    return f"e{float(epochs):g}"
+
+
+def study_epochs(b: dict) -> str:
+    """The pre-training epochs of the scale's study (every objective's; the budget curve's first flat budget at demo scale)."""
+    return b["pretrain"][b["pretrain"].index("--epochs") + 1]
+
+
+def pretrain_command(args: Args, obj: str, dom: str, epochs) -> list:
+    flags = list(BUDGETS[args.scale]["pretrain"])
+    flags[flags.index("--epochs") + 1] = str(epochs)
+    exp = f"study-{obj}-{'multi' if dom == 'all' else dom}-{tag(epochs)}"
+    return [sys.executable, script(PRETRAIN[obj]), "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *flags]
+
+
+def final_val_loss(run):
+    lines = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl")) if "val/loss" in line]
+    return lines[-1]["val/loss"] if lines else None
+
+
+def bc_held_out(runs_dir: str, checkpoint: str, domain: str):
+    """Seed 1's final held-out action error of fully fine-tuned BC on `checkpoint` at the study's BC steps, from any run (None: not yet)."""
+    for path in sorted(glob.glob(os.path.join(runs_dir, "*", "scores.json"))):
+        run = json.load(open(path))
+        a = run.get("args", {})
+        if (a.get("checkpoint") and same(checkpoint, a["checkpoint"]) and a.get("finetune") == "full" and a.get("baseline") == "none"
+                and run.get("domain") == domain and a.get("num_steps") == BC_STEPS):
+            errors = [s["held_out_mse"] for s in run["scores"] if s["seed"] == 1 and s.get("held_out_mse") is not None]
+            if errors:
+                return errors[0]
+    return None
+
+
+def curve_flat(args: Args, e1, e2):
+    """Is the pre-training budget flat from e1 to 2 x e1 = e2 epochs: validation CE down less than 2% and BC's held-out error (seed 1, the
+    first downstream domain) down less than 3%? None while either point is missing."""
+    points = []
+    for epochs in (e1, e2):
+        run, _ = match_run(args.runs_dir, "", pretrain_command(args, "c-bert", "all", epochs))
+        if run is None or pretrain_state(run) != "done":
+            return None
+        points.append((final_val_loss(run), bc_held_out(args.runs_dir, os.path.join(run, "checkpoint.pt"), args.domains.split(",")[0])))
+    (ce1, bc1), (ce2, bc2) = points
+    if None in (ce1, bc1, ce2, bc2):
+        return None
+    return ce2 > ce1 * 0.98 and bc2 > bc1 * 0.97
+
+
+def with_folders(args: Args) -> Args:
+    """`args` with its run and report folders set: each scale has its own unless given."""
+    import dataclasses
+
+    own = "" if args.scale == "demo" else f"_{args.scale}"
+    return dataclasses.replace(args, runs_dir=args.runs_dir or f"study_runs{own}", report_dir=args.report_dir or f"report{own}")
 
 
 def plan(args: Args):
-    """Every step of the study, in order (`Step`); commands that need a checkpoint name it by its run folder."""
+    """Every step of the study, in order (`Step`); commands that need a checkpoint name it by its run folder. A step is done when
+    a run in `--runs-dir` was made by its command (`match_run`), whatever that run's name."""
+    args = with_folders(args)
     b = BUDGETS[args.scale]
+    runs_dir, epochs_study = args.runs_dir, study_epochs(b)
     domains = [d for d in args.domains.split(",") if d]
     objectives = list(PRETRAIN) if args.objectives == "all" else [o for o in args.objectives.split(",") if o]
     tasks = set(args.tasks.split(","))
-    steps, checkpoints = [], {}
-    pretrains = [(obj, "all", f"study-{obj}-multi") for obj in objectives] + [("c-bert", d, f"study-c-bert-{d}") for d in domains
-                                                                               if "c-bert" in objectives and "single-domain" in tasks]
-    for obj, dom, exp in pretrains:
-        run = find_run(args.runs_dir, exp)
+    steps, checkpoints = [], {}  # checkpoints: (objective, domains, epochs) -> the checkpoint's path
+
+    def pretrain(obj, dom, epochs, name, always=True):
+        cmd = pretrain_command(args, obj, dom, epochs)
+        run, note = match_run(runs_dir, cmd[cmd.index("--exp-name") + 1], cmd)
         state = pretrain_state(run)
-        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["pretrain"]]
-        if dom != "all" and os.path.exists(os.path.join(args.data_dir, f"{dom}.npz")):
-            cmd[cmd.index("--epochs") + 1] = str(matched_epochs(args.data_dir, dom, float(cmd[cmd.index("--epochs") + 1])))
-        if state == "partial":
-            cmd += ["--resume", os.path.join(run, "checkpoint.pt")]
-        if "pretrain" in tasks or state == "done":
-            steps.append(Step(f"pretrain {obj} on {dom}", cmd, state, [], "pretrain"))
-            checkpoints[(obj, dom)] = os.path.join(run, "checkpoint.pt") if run else f"<{exp} checkpoint>"
+        if always or state == "done":
+            steps.append(Step(name, cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, [], "pretrain", run, note))
+            checkpoints[(obj, dom, str(epochs))] = os.path.join(run, "checkpoint.pt") if run else f"<{cmd[cmd.index('--exp-name') + 1]} checkpoint>"
+
+    def zeroshot(key, exp, name, needs):
+        cmd = [sys.executable, script("zeroshot_eval.py"), "--checkpoint", checkpoints[key], "--exp-name", exp, "--runs-dir", runs_dir, *b["zeroshot"]]
+        run, note = match_run(runs_dir, exp, cmd)
+        steps.append(Step(name, cmd, "done" if run and os.path.exists(os.path.join(run, "zeroshot.json")) else "todo", needs, "zeroshot", run, note))
+
+    def downstream(name, script_name, domain, exp, finetune, baseline, budget, key, needs):
+        cmd = [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
+               "--finetune", finetune, "--baseline", baseline, *budget] + (["--checkpoint", checkpoints[key]] if key else [])
+        run, note = match_run(runs_dir, exp, cmd, ignore={"checkpoint"} if baseline == "scratch" else ())  # scratch reads only the architecture
+        cmd, state = downstream_step(run, cmd)
+        steps.append(Step(name, cmd, state, needs, "downstream", run, note))
+
+    for obj in objectives:
+        pretrain(obj, "all", epochs_study, f"pretrain {obj} on all", "pretrain" in tasks)
+        for d in (domains if obj == "c-bert" and "single-domain" in tasks else []):
+            found = os.path.exists(os.path.join(args.data_dir, f"{d}.npz"))  # single-domain pre-training gets the multi-domain model's steps
+            pretrain(obj, d, matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study, f"pretrain {obj} on {d}", "pretrain" in tasks)
+    curve = []  # the pre-training budget curve: C-BERT at each budget (the study's own budget is its run above), the last only if not flat before it
+    if "pretrain-budget" in tasks and b.get("curve") and "c-bert" in PRETRAIN:
+        full = list(b["curve"])
+        curve = [e for e in full[:3] + (full[3:4] if len(full) > 3 and curve_flat(args, full[1], full[2]) is False else []) if str(e) != epochs_study]
+    for epochs in curve:
+        pretrain("c-bert", "all", epochs, f"pretrain c-bert budget {epochs} epochs")
     total, every = b["budget"]
     for obj in [o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks]:  # one longer run, its checkpoints kept
         exp = f"study-budget-{obj}"
-        run = find_run(args.runs_dir, exp)
+        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
+               *b["pretrain"], "--steps", str(total), "--save-interval", str(every), "--keep-checkpoints", "--eval-interval", str(math.gcd(100, every))]
+        run, note = match_run(runs_dir, exp, cmd)
         state = pretrain_state(run)
-        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *b["pretrain"],
-               "--steps", str(total), "--save-interval", str(every), "--keep-checkpoints", "--eval-interval", str(math.gcd(100, every))]  # val CE at each kept step
-        steps.append(Step(f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, [], "pretrain"))
+        steps.append(Step(f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, [],
+                          "pretrain", run, note))
         for k in [*range(every, total, every), total]:
-            zexp = f"study-budget-zeroshot-{obj}-{k}"
-            steps.append(Step(f"zero-shot {obj} budget step {k}", [sys.executable, script("zeroshot_eval.py"), "--checkpoint",
-                          os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>", "--exp-name", zexp, "--runs-dir", args.runs_dir,
-                          *b["zeroshot"]],
-                              output_state(args.runs_dir, zexp, "zeroshot.json"), [f"pretrain {obj} budget"], "zeroshot"))
-    for (obj, dom), ckpt in checkpoints.items():
-        exp = f"study-zeroshot-{obj}-{dom}"
-        if "zeroshot" in tasks:
-            steps.append(Step(f"zero-shot {obj} ({dom})", [sys.executable, script("zeroshot_eval.py"), "--checkpoint", ckpt, "--exp-name", exp, "--runs-dir",
-                                                            args.runs_dir, *b["zeroshot"]],
-                              output_state(args.runs_dir, exp, "zeroshot.json"), [f"pretrain {obj} on {dom}"], "zeroshot"))
+            checkpoints[(obj, "budget", str(k))] = os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>"
+            zeroshot((obj, "budget", str(k)), f"study-budget-zeroshot-{obj}-{k}", f"zero-shot {obj} budget step {k}", [f"pretrain {obj} budget"])
+    for obj, dom, epochs in [k for k in checkpoints if k[1] != "budget"]:
+        if obj == "c-bert" and dom == "all" and epochs != epochs_study:
+            zeroshot((obj, dom, epochs), f"study-zeroshot-{obj}-{dom}-{tag(epochs)}", f"zero-shot c-bert budget {epochs} epochs",
+                     [f"pretrain c-bert budget {epochs} epochs"])
+        elif "zeroshot" in tasks:
+            zeroshot((obj, dom, epochs), f"study-zeroshot-{obj}-{dom}-{tag(epochs)}", f"zero-shot {obj} ({dom})", [f"pretrain {obj} on {dom}"])
     for d in domains:
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
@@ -278,31 +452,32 @@ def plan(args: Args):
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
             budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
-            if task not in tasks or budget is None or (baseline != "mlp" and (obj, dom) not in checkpoints):
+            key = None if baseline == "mlp" else next((k for k in checkpoints if k[:2] == (obj, dom) and (dom != "all" or k[2] == epochs_study)), "missing")
+            if task not in tasks or budget is None or key == "missing":
                 continue
-            exp = f"study-{task}-{baseline if baseline != 'none' else obj + '-' + dom + '-' + ft}"
-            cmd = [sys.executable, script(name), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, "--finetune", ft,
-                   "--baseline", baseline, *budget]
-            if baseline != "mlp":
-                cmd += ["--checkpoint", checkpoints[(obj, dom)]]
-            steps.append(Step(f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", *downstream_step(args.runs_dir, exp, cmd),
-                              [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"], "downstream"))
-    for d in domains if ("c-bert", "all") in checkpoints and "bc-budget" in tasks else []:  # twice the BC steps, one seed: is the budget flat?
-        for ft, baseline in (("full", "none"), ("full", "scratch")):
-            exp = f"study-bc-budget-{'c-bert-' + ft if baseline == 'none' else baseline}"
-            cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
-                   "--finetune", ft, "--baseline", baseline, *b["bc-budget"], "--checkpoint", checkpoints[("c-bert", "all")]]
-            steps.append(Step(f"downstream_bc {d} budget: {'c-bert (all, ' + ft + ')' if baseline == 'none' else baseline}", *downstream_step(args.runs_dir, exp, cmd),
-                              ["pretrain c-bert on all"], "downstream"))
-    for d in domains if ("c-bert", "all") in checkpoints and "recipe" in tasks and b["recipe"] else []:  # the fine-tuning recipes at equal steps
-        flags, recipes = b["recipe"]
-        for recipe, extra in recipes.items():
-            exp = f"study-recipe-{recipe}"
-            cmd = [sys.executable, script("downstream_bc.py"), "--domain", d, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir,
-                   "--finetune", "full", *flags, *extra, "--checkpoint", checkpoints[("c-bert", "all")]]
-            steps.append(Step(f"downstream_bc {d} recipe: {recipe}", *downstream_step(args.runs_dir, exp, cmd), ["pretrain c-bert on all"], "downstream"))
-    steps.append(Step("report", [sys.executable, script("report.py"), "--runs", args.runs_dir, "--out", args.report_dir, "--exp-prefix", "study-"], "always",
-                      [step.name for step in steps], "report"))
+            policy = baseline if baseline != "none" else f"{obj}-{dom}-{tag(key[2])}-{ft}"
+            downstream(f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", name, d, f"study-{task}-{policy}", ft,
+                       baseline, budget, key, [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"])
+        if "bc" in tasks and b["downstream"].get("bc mlp equal budget"):  # the MLP at the transformers' samples: how much of its lead is its budget
+            downstream(f"downstream_bc {d}: mlp at the transformers' budget", "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp",
+                       b["downstream"]["bc mlp equal budget"], None, [])
+        for epochs in curve:  # the budget curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
+            downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
+                       "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"])
+        key = ("c-bert", "all", epochs_study)
+        if key in checkpoints and "bc-budget" in tasks:  # twice the BC steps, one seed: is the budget flat?
+            for baseline in ("none", "scratch"):
+                exp = f"study-bc-budget-{'c-bert-' + tag(epochs_study) + '-full' if baseline == 'none' else baseline}"
+                downstream(f"downstream_bc {d} budget: {'c-bert (all, full)' if baseline == 'none' else baseline}", "downstream_bc.py", d, exp, "full", baseline,
+                           b["bc-budget"], key, ["pretrain c-bert on all"])
+        if key in checkpoints and "recipe" in tasks and b["recipe"]:  # the fine-tuning recipes at equal steps
+            flags, recipes = b["recipe"]
+            for recipe, extra in recipes.items():
+                downstream(f"downstream_bc {d} recipe: {recipe}", "downstream_bc.py", d, f"study-recipe-{recipe}", "full", "none", [*flags, *extra], key,
+                           ["pretrain c-bert on all"])
+    done_runs = [st.run for st in steps if st.state == "done" and st.run]
+    steps.append(Step("report", [sys.executable, script("report.py"), "--runs", runs_dir, "--out", args.report_dir, "--exp-prefix", "study-",
+                                 *(["--run-dirs", *done_runs] if done_runs else [])], "always", [step.name for step in steps], "report"))
     return steps
 
 
@@ -311,7 +486,7 @@ def missing_output(args: Args, name: str):
     step = next((s for s in plan(args) if s.name == name), None)
     if step is None or step.state in ("done", "always"):
         return None
-    return (f"step {name!r} succeeded but its output is not where the study looks ({args.runs_dir}/); it is not run again: "
+    return (f"step {name!r} succeeded but its output is not where the study looks ({with_folders(args).runs_dir}/); it is not run again: "
             f"check that its command writes there: {' '.join(step.command[1:])}")
 
 
@@ -320,6 +495,14 @@ def job_command(step: Step, gpus: int) -> list:
     if step.stage == "pretrain" and gpus > 1:
         return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={gpus}", *step.command[1:]]
     return step.command
+
+
+def shown(cmd: list) -> str:
+    """A command as the study prints it: the report's list of run folders counted, not spelled out."""
+    if "--run-dirs" in cmd:
+        i = cmd.index("--run-dirs")
+        cmd = cmd[: i + 1] + [f"<{len(cmd) - i - 1} run folders: the steps done>"]
+    return " ".join(cmd[1:])
 
 
 def run_local(args: Args):
@@ -331,9 +514,9 @@ def run_local(args: Args):
         todo = [(i, step) for i, step in enumerate(steps, 1) if step.state != "done" and step.name not in ran]
         if not todo:
             break
-        i, (name, cmd, _, _, _) = todo[0]
+        i, (name, cmd) = todo[0][0], todo[0][1][:2]
         ran.add(name)
-        print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {' '.join(cmd[1:])}", flush=True)
+        print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {shown(cmd)}", flush=True)
         if subprocess.run(cmd).returncode != 0:
             raise SystemExit(f"error: step {i} ({name}) failed; fix it and rerun `python study.py` to continue from there")
         if problem := missing_output(args, name):
@@ -347,13 +530,14 @@ if __name__ == "__main__":
     args = tyro.cli(study.Args)
     if args.scale not in BUDGETS:
         raise SystemExit(f"error: unknown --scale {args.scale!r}; valid: {', '.join(BUDGETS)}")
+    args = study.with_folders(args)
     if args.launcher not in ("local", "submitit"):
         raise SystemExit(f"error: unknown --launcher {args.launcher!r}; valid: local, submitit")
     if args.cluster not in ("auto", "slurm", "local"):
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    valid = ("pretrain", "zeroshot", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
+    valid = ("pretrain", "pretrain-budget", "zeroshot", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
     if unknown := [t for t in args.tasks.split(",") if t not in valid]:
         raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
@@ -364,12 +548,13 @@ if __name__ == "__main__":
     for i, step in enumerate(steps, 1):
         name, state, needs = step.name, step.state, step.needs
         cmd = job_command(step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0)  # what the step's job really runs
-        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}{seeds_done(step.command)}" + (f"\n          {' '.join(cmd[1:])}" if args.dry_run and state != "done" else "")
+        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}{seeds_done(step.command)}" + (f"\n          {step.note}" if step.note else "")
+              + (f"\n          {shown(cmd)}" if args.dry_run and state != "done" else "")
               + (f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}" if args.dry_run and needs and state != "done" else ""))
     if args.dry_run:
         sys.exit(0)
     if args.launcher == "submitit":
         import study_submitit
 
-        sys.exit(study_submitit.launch_submitit(args))
+        sys.exit(study_submitit.launch_submitit(args, study.plan, study.job_command, study.missing_output))
     study.run_local(args)

@@ -3,6 +3,8 @@ executor elsewhere), submitted once the steps it needs are done; `python study.p
 
 A job plans the study again where it runs (so it names the checkpoint its pre-training wrote), runs its step's command line,
 and records when it started and ended; on preemption or the time limit it stops the command with Ctrl-C and is requeued.
+This module does not import study.py: study.py hands it the plan, the job command builder and the output check (the jobs
+unpickle those functions by reference to the study module).
 """
 
 import fcntl
@@ -13,8 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-
-from study import Args, job_command, missing_output, plan
 
 
 def slug(name: str) -> str:
@@ -27,14 +27,16 @@ class StepJob:
     time limit it stops the command with Ctrl-C (a pre-training saves its checkpoint) and asks to be
     requeued; the requeued job resumes (submitit's checkpointing protocol)."""
 
-    def __init__(self, args: Args, name: str, cwd: str, gpus=None):
-        self.args, self.name, self.cwd, self.gpus, self._proc = args, name, cwd, gpus, None  # gpus: the local executor's share
+    def __init__(self, args, name: str, cwd: str, study, gpus=None):
+        """`study`: (plan, job_command, missing_output) of study.py; gpus: the local executor's share."""
+        self.args, self.name, self.cwd, self.study, self.gpus, self._proc = args, name, cwd, study, gpus, None
 
     def __getstate__(self):  # the running process does not travel with a requeued job
         return {k: v for k, v in self.__dict__.items() if k != "_proc"} | {"_proc": None}
 
     def __call__(self):
         os.chdir(self.cwd)
+        plan, job_command, missing_output = self.study
         step = next(s for s in plan(self.args) if s.name == self.name)
         cmd = job_command(step, getattr(self.args, step.stage).gpus if self.gpus is None else len(self.gpus))
         import submitit
@@ -63,7 +65,7 @@ class StepJob:
                 self._proc.wait(timeout=120)
             except subprocess.TimeoutExpired:
                 self._proc.kill()
-        return submitit.helpers.DelayedSubmission(StepJob(self.args, self.name, self.cwd, self.gpus))
+        return submitit.helpers.DelayedSubmission(StepJob(self.args, self.name, self.cwd, self.study, self.gpus))
 
 
 def job_alive(executor, job_id: str) -> bool:
@@ -88,9 +90,10 @@ def local_gpus() -> list:
         return []
 
 
-def launch_submitit(args: Args):
+def launch_submitit(args, plan, job_command, missing_output):
     """Submit each step that is not done once the steps it needs are done, at most `max_jobs` at a time; report
-    failures with their log and command, never start a failed step's dependents, and let the rest go on."""
+    failures with their log and command, never start a failed step's dependents, and let the rest go on. `plan(args)` lists the
+    study's steps, `job_command(step, gpus)` is what a job of a step runs, `missing_output(args, name)` checks a step that succeeded."""
     import submitit
 
     os.makedirs(os.path.join(args.log_dir, "claims"), exist_ok=True)
@@ -152,7 +155,7 @@ def launch_submitit(args: Args):
                     gpu_args = {"gpus_per_node": 0}  # the job hands its GPUs to the step itself (CUDA_VISIBLE_DEVICES)
                 executor.update_parameters(name=f"pasta-{slug(name)}"[:64], timeout_min=int(res.hours * 60), cpus_per_task=res.cpus, mem_gb=res.mem_gb,
                                            slurm_partition=args.slurm_partition, slurm_additional_parameters=extra, **gpu_args)
-                job = executor.submit(StepJob(args, name, os.getcwd(), busy.get(name)))
+                job = executor.submit(StepJob(args, name, os.getcwd(), (plan, job_command, missing_output), busy.get(name)))
                 with open(claim, "w") as f:
                     json.dump({"job_id": job.job_id, "cluster": executor.cluster, "submitted": time.time()}, f)
                 running[name] = job

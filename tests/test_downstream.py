@@ -1,5 +1,6 @@
 """downstream_bc.py / downstream_td3bc.py: sensor failure, gravity, scores, rollout windows, fine-tuning modes."""
 
+import os
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import torch.nn as nn
 
 import common
 import downstream_bc as D
-from conftest import run_script
+from conftest import ROOT, run_script
 
 TINY = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
         "--wandb-mode", "disabled"]
@@ -364,3 +365,17 @@ def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data
     bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "gravity_x4",
                      "--wandb-mode", "disabled", cwd=tmp_path)
     assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
+
+
+@pytest.mark.parametrize("name", ["downstream_bc", "downstream_td3bc"])
+def test_jax_is_told_not_to_preallocate_before_it_is_imported(name):
+    """torch and JAX share one GPU in these scripts: the variable is set by the time the script's module is loaded, before jax is, unless set."""
+    import subprocess
+    import sys
+
+    check = (f"import os, sys; sys.path.insert(0, {ROOT!r}); import {name}; assert 'jax' not in sys.modules; "
+             "print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'])")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_PYTHON_CLIENT_PREALLOCATE"}
+    assert subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True).stdout.strip() == "false"
+    user = subprocess.run([sys.executable, "-c", check], env=env | {"XLA_PYTHON_CLIENT_PREALLOCATE": "true"}, capture_output=True, text=True)
+    assert user.stdout.strip() == "true", user.stderr[-2000:]

@@ -10,40 +10,57 @@ import study_submitit
 from conftest import run_script
 
 
-def fake_pretrain(runs, exp, step, total):
-    d = runs / f"all__{exp}__1__123"
+def fake_run(runs, folder, cmd, **files):
+    """A run folder as the step's command would have made it: its config (the command's Args) and the given files."""
+    d = runs / folder
     d.mkdir(parents=True)
-    (d / "checkpoint.pt").write_bytes(b"x")
-    json.dump({"total_steps": total}, open(d / "config.json", "w"))
-    (d / "metrics.jsonl").write_text(json.dumps({"step": step}) + "\n")
+    config = {"args": study.command_args(cmd), "command": " ".join(os.path.basename(c) if i == 0 else c for i, c in enumerate(cmd[1:]))}
+    for name, content in {"config.json": json.dumps(config | files.pop("config", {})), **files}.items():
+        (d / name).write_text(content) if isinstance(content, str) else (d / name).write_bytes(content)
     return d
+
+
+def fake_pretrain(runs, cmd, step, total, stamp=123):
+    exp = cmd[cmd.index("--exp-name") + 1]
+    return fake_run(runs, f"all__{exp}__1__{stamp}", cmd, config={"total_steps": total}, **{"checkpoint.pt": b"x", "metrics.jsonl": json.dumps({"step": step}) + "\n"})
+
+
+def commands(args):
+    return {st.name: st.command for st in study.plan(args)}
 
 
 def test_dry_run_lists_and_skips(tmp_path):
     runs = tmp_path / "runs"
-    args = study.Args(runs_dir=str(runs), domains="hopper", objectives="all", tasks="pretrain,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
+    args = study.Args(runs_dir=str(runs), domains="hopper", objectives="all",
+                      tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
     steps = study.plan(args)
     names = [st.name for st in steps]
-    # every task: 6 multi-domain objectives + 1 single-domain C-BERT, a zero-shot for each, 13 downstream runs (the demo scale runs no transformer
-    # TD3-BC), the report, the pre-training budget: one longer C-GPT and C-BERT run (2500 steps at demo scale), a zero-shot of each kept checkpoint,
-    # the downstream budget: C-BERT full and no pre-training at twice the BC steps, and the five fine-tuning recipes
-    assert len(steps) == 7 + 7 + 13 + 1 + 2 * (1 + 5) + 2 + 5 and names[-1] == "report"
+    # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 8 and 16 epochs (4 is the study's own; 32 waits for 8
+    # and 16), a zero-shot of each, 13 downstream runs (the demo scale runs no transformer TD3-BC), the MLP at the transformers' budget, the
+    # curve's two BC runs, the report; the longer C-GPT and C-BERT runs (2500 steps at demo scale) and a zero-shot of each kept checkpoint;
+    # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the five fine-tuning recipes
+    assert len(steps) == 9 + 9 + 13 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 5 and names[-1] == "report"
     default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
-    # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot; BC of C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM
-    # full, the raw MLP; the MLP's TD3-BC; the two budget checks; the five recipes; the report
-    assert len(default) == 3 + 3 + 7 + 1 + 2 + 5 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
+    # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned; BC of
+    # C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM full, the raw MLP at its budget and at the transformers'; the MLP's
+    # TD3-BC; the two budget checks; the report
+    assert len(default) == 5 + 5 + 7 + 1 + 1 + 2 + 2 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
+    assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
     assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")  # every step writes where the study looks
-    budget = {st.name: (st.command, st.needs) for st in steps if "budget" in st.name}
+    cmds = {st.name: st.command for st in steps}
+    assert cmds["pretrain c-bert budget 16 epochs"][cmds["pretrain c-bert budget 16 epochs"].index("--epochs") + 1] == "16"
+    curve_bc = cmds["downstream_bc hopper budget 8 epochs: c-bert (all, full)"]
+    assert curve_bc[curve_bc.index("--seeds") + 1] == "1" and "<study-c-bert-multi-e8 checkpoint>" in curve_bc
+    budget = {st.name: (st.command, st.needs) for st in steps if "budget step" in st.name or st.name.endswith(" budget")}
     assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
     assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)]
     assert all(needs == ["pretrain c-gpt budget"] for n, (_, needs) in budget.items() if n.startswith("zero-shot c-gpt"))
     assert all(st.state == "todo" for st in steps[:-1])
     assert {st.stage for st in steps} == {"pretrain", "zeroshot", "downstream", "report"} and steps[0].stage == "pretrain"
-    done = fake_pretrain(runs, "study-c-bert-multi", 10, 10)
-    partial = fake_pretrain(runs, "study-c-gpt-multi", 4, 10)
-    bc = runs / "hopper__study-bc-c-bert-all-full__c-bert-full__1__124"
-    bc.mkdir()
-    (bc / "scores.json").write_text("{}")
+    done = fake_pretrain(runs, cmds["pretrain c-bert on all"], 10, 10, stamp=100)
+    partial = fake_pretrain(runs, cmds["pretrain c-gpt on all"], 4, 10, stamp=101)
+    cmds = commands(args)  # C-BERT's checkpoint is known now
+    fake_run(runs, "hopper__any-name__c-bert-full__1__124", cmds["downstream_bc hopper: c-bert (all, full)"], **{"scores.json": "{}"})  # its name says nothing
     steps = {st.name: (st.command, st.state) for st in study.plan(args)}
     assert steps["pretrain c-bert on all"][1] == "done"
     cmd, state = steps["pretrain c-gpt on all"]
@@ -51,35 +68,62 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: c-bert (all, full)"][1] == "done"
     assert str(done / "checkpoint.pt") in steps["downstream_bc hopper: c-bert (all, probe)"][0]
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
-    started = runs / "hopper__study-bc-mlp__mlp__1__125"  # a downstream run that started and did not finish: resumed
-    started.mkdir()
-    (started / "config.json").write_text(json.dumps({"args": {"num_steps": 20000}}))
+    started = fake_run(runs, "hopper__study-bc-mlp__mlp__1__125", cmds["downstream_bc hopper: mlp"])  # started and did not finish: resumed
     cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(started)]
-    stale = runs / "hopper__study-bc-mlp__mlp__1__126"  # a later run of another budget (the study's budget changed since): a new run
-    stale.mkdir()
-    (stale / "config.json").write_text(json.dumps({"args": {"num_steps": 500}}))
-    (stale / "scores.json").write_text("{}")
-    cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
-    assert state == "todo" and "--resume" not in cmd
-    last = runs / "hopper__study-bc-c-bert-all-last-layer__c-bert-last-layer__1__127"  # a partial run with one seed of three done
-    last.mkdir()
-    (last / "config.json").write_text(json.dumps({"args": {"num_steps": study.BC_STEPS}}))
-    (last / "seed1.json").write_text("{}")
-    budget = fake_pretrain(runs, "study-budget-c-bert", 2500, 2500)
+    mlp = cmds["downstream_bc hopper: mlp"]
+    other = mlp[: mlp.index("--num-steps") + 1] + ["500"] + mlp[mlp.index("--num-steps") + 2 :]  # one budget flag changed
+    fake_run(runs, "hopper__study-bc-mlp__mlp__1__126", other, **{"scores.json": "{}"})
+    step = next(st for st in study.plan(args) if st.name == "downstream_bc hopper: mlp")
+    assert step.state == "partial" and step.run == str(started)  # the run of the other budget is not the step's
+    (started / "config.json").unlink()
+    step = next(st for st in study.plan(args) if st.name == "downstream_bc hopper: mlp")
+    assert step.state == "todo" and "--resume" not in step.command and step.run is None
+    assert step.note == "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there, 20000 in the plan); a new run is planned"
+    last = cmds["downstream_bc hopper: c-bert (all, last-layer)"]
+    fake_run(runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"})  # one seed of three done
+    budget_run = fake_pretrain(runs, cmds["pretrain c-bert budget"], 2500, 2500, stamp=128)
     assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
-    assert {st.name: st.command for st in study.plan(args)}["zero-shot c-bert budget step 1000"][3] == str(budget / "checkpoint_1000.pt")
+    assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "22 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
+    assert "24 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
     assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
+    assert "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there" in proc.stdout
+    assert "--run-dirs <2 run folders: the steps done>" in proc.stdout
     gpus = run_script("study.py", "--runs-dir", str(runs), "--dry-run", "--launcher", "submitit", "--pretrain.gpus", "4", cwd=tmp_path)
     assert gpus.returncode == 0, gpus.stderr
     import re
 
     torchrun = re.findall(r"-m torch.distributed.run --standalone --nproc_per_node=4 \S*(pasta_\w+.py) --domains all", gpus.stdout)
-    assert torchrun == ["pasta_cgpt.py", "pasta_mtm.py"]  # what those jobs run (C-BERT's pre-training is done: no command shown)
+    assert torchrun == ["pasta_cgpt.py", "pasta_mtm.py", "pasta_cbert.py", "pasta_cbert.py"]  # C-BERT's study budget is done; its curve's are not
     assert re.search(r"\n {10}\S*zeroshot_eval.py --checkpoint", gpus.stdout)  # a zero-shot job runs the script itself
+
+
+def test_other_scales_count_none_of_the_demo_runs_and_write_elsewhere(tmp_path):
+    demo = study.Args(runs_dir=str(tmp_path / "study_runs"), domains="hopper")
+    cmds = commands(demo)
+    fake_pretrain(tmp_path / "study_runs", cmds["pretrain c-bert on all"], 10, 10)
+    fake_run(tmp_path / "study_runs", "hopper__study-bc-mlp__mlp__1__124", cmds["downstream_bc hopper: mlp"], **{"scores.json": "{}"})
+    assert {st.name: st.state for st in study.plan(demo)}["downstream_bc hopper: mlp"] == "done"
+    for scale in ("paper", "smoke"):
+        # pointed at the demo's runs, the other scales' steps find them made differently
+        steps = study.plan(study.Args(runs_dir=str(tmp_path / "study_runs"), domains="hopper", scale=scale))
+        assert not [st.name for st in steps if st.state == "done"], scale
+        assert "was made differently (" in next(st for st in steps if st.name == "downstream_bc hopper: mlp").note
+        own = study.with_folders(study.Args(scale=scale))
+        assert (own.runs_dir, own.report_dir) == (f"study_runs_{scale}", f"report_{scale}")
+    assert (study.with_folders(study.Args()).runs_dir, study.with_folders(study.Args()).report_dir) == ("study_runs", "report")
+
+
+def test_commands_and_recorded_configs_compare_as_values():
+    cmd = ["python", "downstream_bc.py", "--num-steps", "6000", "--adam-betas", "0.9", "0.95", "--no-sensor-failure", "--save-model",
+           "--checkpoint", "./study_runs/x/checkpoint.pt"]
+    want = study.command_args(cmd)
+    assert want["num_steps"] == "6000" and want["adam_betas"] == ["0.9", "0.95"] and want["sensor_failure"] is False and want["save_model"] is True
+    assert want["learning_rate"] == 3e-4  # a flag not given: the script's default
+    assert study.same("6000", 6000) and study.same(["0.9", "0.95"], [0.9, 0.95]) and study.same("./study_runs/x/checkpoint.pt", "study_runs/x/checkpoint.pt")
+    assert not study.same("6000", 3000) and not study.same(False, True) and not study.same("full", "probe") and not study.same(None, "x")
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -118,7 +162,7 @@ def outputs(root):
     """The kinds of files a study wrote: run files by step kind, and the report."""
     kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "elsewhere" / "runs" / "*" / "*"))
              if os.path.basename(p) in ("checkpoint.pt", "config.json", "metrics.jsonl", "zeroshot.json")}
-    return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report" / "*"))}
+    return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report_smoke" / "*"))}  # the smoke scale's own report folder
 
 
 def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tmp_path):
@@ -138,14 +182,15 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tm
     local = run_script("study.py", *SMOKE, *data, cwd=tmp_path / "local")
     assert local.returncode == 0, local.stderr[-3000:]
     assert outputs(tmp_path / "submitit") == outputs(tmp_path / "local") and ("report", "tables.md") in outputs(tmp_path / "local")
-    assert ("study-c-gpt-multi", "checkpoint.pt") in outputs(tmp_path / "local") and not (tmp_path / "local" / "runs").exists()
+    assert ("study-c-gpt-multi-e0.05", "checkpoint.pt") in outputs(tmp_path / "local") and not (tmp_path / "local" / "runs").exists()
     # a second submission finds everything done and submits nothing
     again = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[-2000:]
 
 
 def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data, tmp_path):
-    fake_pretrain(tmp_path / "elsewhere" / "runs", "study-c-gpt-multi", 4, 10)  # a partial pre-training whose checkpoint cannot be read
+    cmd = commands(study.Args(runs_dir="elsewhere/runs", data_dir=str(synthetic_data), scale="smoke", objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))
+    fake_pretrain(tmp_path / "elsewhere" / "runs", cmd["pretrain c-gpt on all"], 4, 10)  # a partial pre-training whose checkpoint cannot be read
     proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), "--launcher", "submitit", cwd=tmp_path)
     assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
@@ -163,7 +208,7 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     import sys
     import time
 
-    job = study_submitit.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path))
+    job = study_submitit.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path), (study.plan, study.job_command, study.missing_output))
     script = ("import time\ntry:\n    open('ready', 'w').close()\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
               "    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n")
     job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as StepJob starts it
@@ -197,7 +242,9 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     assert "--no-sensor-failure" in long_full and flag(demo["downstream_bc hopper budget: scratch"], "--baseline") == "scratch"
     assert not [n for n in demo if n.startswith("downstream_bc hopper budget: c-bert (all, probe")]
     assert flag(paper["downstream_bc hopper budget: c-bert (all, full)"], "--num-steps") == "160000"
-    assert not [n for n in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc")) if "budget" in n[0]]
+    assert not [st for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc")) if st.name.startswith("downstream_bc hopper budget")]
+    equal = demo["downstream_bc hopper: mlp at the transformers' budget"]  # the MLP's control: the transformers' steps and batch, its own recipe
+    assert (flag(equal, "--num-steps"), flag(equal, "--batch-size"), flag(equal, "--seeds")) == (str(study.BC_STEPS), "64", "3") and "--lr-schedule" not in equal
 
 
 def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_path):
@@ -230,3 +277,38 @@ def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkey
         message = str(e)
     assert calls == ["pretrain"] and "succeeded but its output is not where the study looks" in message and str(tmp_path / "elsewhere") in message
     assert "\n" not in message
+
+
+def test_a_smoke_study_in_a_clone_with_the_demo_outputs_leaves_them_unchanged(synthetic_data, tmp_path):
+    """A clone that holds the demo study: the other scales count none of its runs as done, and a smoke study writes only its own folders."""
+    import hashlib
+    import shutil
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    clone = tmp_path / "clone"
+    shutil.copytree(root, clone, ignore=shutil.ignore_patterns(".git", ".venv*", "__pycache__", "wandb", "study_runs_*", "report_*", "runs"))
+
+    def digest():
+        files = sorted(p for d in ("study_runs", "report") for p in glob.glob(str(clone / d / "**" / "*"), recursive=True) if os.path.isfile(p))
+        return {os.path.relpath(p, clone): hashlib.sha256(open(p, "rb").read()).hexdigest() for p in files}
+
+    before = digest()
+    assert any("checkpoint.pt" in p for p in before)  # the demo study's outputs are there
+    for scale in ("paper", "smoke"):
+        for where in ([], ["--runs-dir", "study_runs"]):  # its own folder, or pointed at the demo's runs: nothing is done
+            proc = run_script("study.py", "--scale", scale, "--dry-run", *where, cwd=clone)
+            assert proc.returncode == 0, proc.stderr[-2000:]
+            assert " steps, 0 done already" in proc.stdout and "\n[ 1/" in proc.stdout and " done    " not in proc.stdout, (scale, where, proc.stdout[:3000])
+    proc = run_script("study.py", "--scale", "smoke", "--objectives", "c-bert", "--tasks", "pretrain,zeroshot", "--domains", "hopper",
+                      "--data-dir", str(synthetic_data), cwd=clone)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert glob.glob(str(clone / "study_runs_smoke" / "*__study-c-bert-multi-e0.05__*" / "checkpoint.pt")) and (clone / "report_smoke" / "tables.md").exists()
+    assert digest() == before  # byte for byte
+
+
+def test_the_launcher_does_not_import_the_study():
+    import ast
+
+    tree = ast.parse(open(study_submitit.__file__).read())
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names} | {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert "study" not in imported  # study.py hands the launcher what it needs: the import runs one way
