@@ -87,7 +87,10 @@ class Args:
     episode_length: int = 1000
     """evaluation horizon (paper: 1000)"""
     sensor_failure: bool = True
-    """also evaluate with each of the observation coordinates 0..num_sensors-1 zeroed"""
+    """also evaluate with each of the observation coordinates 0..num_sensors-1 failed (reading --sensor-value)"""
+    sensor_value: str = "zero"
+    """what a failed sensor reads at every step of the episode: zero (the paper's), mean (that coordinate's dataset mean), or mask (the
+    MASK token, in the whole window: component-level transformers only)"""
     num_sensors: int = 11
     """sensor-failure variants (paper: 11)"""
     dynamics_change: bool = True
@@ -239,9 +242,10 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
 
 
 @torch.no_grad()
-def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, tokenizer, windows, device, record=()):
+def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, tokenizer, windows, device, record=(), fill=0.0, mask_failed=False):
     """Returns (E,) of one episode per env, early termination respected. Each env keeps its own token
     history, windowed by `windows` exactly as in training (`windows` None: the policy reads raw obs).
+    A failed sensor (`keep` 0) reads `fill` (0, or (K,) dataset means), or its token is MASK (`mask_failed`) at every step.
     With `record` (env indices), returns ((E,), {env: [(q, qd) of every step until it ends]}) for rendering."""
     import jax
 
@@ -254,9 +258,10 @@ def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, to
     for t in tqdm(range(horizon), desc=f"rollout seed {seed}, {E} envs", leave=False):
         for e in [e for e in record if alive[e]]:
             trajectories[e].append((np.asarray(state.pipeline_state.q[e]), np.asarray(state.pipeline_state.qd[e])))
-        o = torch.from_dlpack(state.obs).to(device) * keep  # (E, K), failed sensors read 0
+        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(fill, device=device)  # (E, K), failed sensors read `fill`
         rows = torch.arange(E, device=device) * horizon + t
-        history[rows, : spec.obs_dim] = tokenizer.encode(o, "observations")
+        observed = tokenizer.encode(o, "observations")
+        history[rows, : spec.obs_dim] = torch.where(keep > 0, observed, tokenizer.mask_token) if mask_failed else observed
         live = alive.bool()  # an ended env's action is never scored: the policy runs on the live ones only
         a = torch.zeros(E, spec.act_dim, device=device)
         a[live] = policy(obs=o[live]) if windows is None else policy(window=windows(history, first, rows[live]))
@@ -392,6 +397,11 @@ if __name__ == "__main__":
     val_steps = torch.from_numpy(np.sort(np.random.default_rng(1).choice(np.flatnonzero(held_out), min(args.val_samples, int(held_out.sum())), replace=False)))
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
     modality = ckpt is not None and ckpt["tokenization"] == "modality"
+    if args.sensor_value not in ("zero", "mean", "mask"):
+        raise SystemExit(f"error: unknown --sensor-value {args.sensor_value!r}; valid: zero, mean, mask")
+    if args.sensor_value == "mask" and (modality or args.baseline == "mlp"):
+        raise SystemExit(f"error: --sensor-value mask needs a component-level checkpoint (the {'modality level has no MASK token per sensor' if modality else 'raw MLP reads no tokens'}); use zero or mean")
+    fill = torch.as_tensor(obs_mean, dtype=torch.float32) if args.sensor_value == "mean" else 0.0  # what a failed sensor reads
     if args.past_actions == "mask" and (modality or args.baseline == "mlp"):
         raise SystemExit("error: --past-actions mask needs a component-level checkpoint (the raw MLP reads no past actions)")
     causal = ckpt is not None and ckpt["attention"] == "causal"  # as it was pre-trained
@@ -572,7 +582,7 @@ if __name__ == "__main__":
         policy.eval()
         record = [i * N for i, (_, variant, _, _) in enumerate(settings) if variant in args.video_settings] if args.capture_video else []
         returns = rollout(policy, env_reset, env_step, keep, seed, args.episode_length, spec, tokenizer, None if args.baseline == "mlp" else windows, device,
-                          record=record)
+                          record=record, fill=fill, mask_failed=args.sensor_value == "mask")
         returns, trajectories = returns if record else (returns, {})
         returns = returns.view(S, N).cpu().numpy()
         for e, trajectory in trajectories.items():  # the first env of each rendered setting

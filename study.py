@@ -80,9 +80,10 @@ class Args:
     objectives: str = "c-gpt,c-bert,mtm"
     """pre-training objectives to include, comma-separated (the paper's c-gpt, c-bert, c-mtm, c-smart, mtm, smart, or the OBJECTIVE of any other
     pasta_*.py beside study.py), or all (default: the three the study fine-tunes: component level causal and bidirectional, modality level)"""
-    tasks: str = "pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget"
+    tasks: str = "pretrain,pretrain-budget,zeroshot,mlp-tuning,bc,td3bc,bc-budget"
     """parts of the study to include (the report always runs last). pretrain-budget: the pre-training budget curve, C-BERT pre-trained at each of
     the scale's `curve` epochs (the last only if the two before it are not flat), each evaluated zero-shot and fully fine-tuned (BC, seed 1);
+    mlp-tuning: the raw MLP at 2 and 3 hidden layers of 256, 5 seeds, the standard task (its depth per domain: `MLP_LAYERS`);
     bc: C-BERT fully fine-tuned, last-layer and probed, no pre-training, every other objective fully fine-tuned, the raw MLP (at its own budget
     and at the transformers'); td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training, one seed at twice the
     study's BC steps (is the study's budget flat?). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
@@ -127,6 +128,8 @@ RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's const
 }
 
 BC_RECIPE = RECIPES["cosine"]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
+MLP_TUNING = (2, 3)  # hidden layers of 256 the raw MLP is tried with on each domain (the paper tuned its MLP per domain and task)
+MLP_LAYERS = {}  # domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
 BC_STEPS = 6000  # the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000); bc-budget checks them against twice as many
 
 BUDGETS = {
@@ -137,6 +140,8 @@ BUDGETS = {
                               "--val-samples", "512", "--save-model", *BC_RECIPE],
                  "bc trained": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
                                 str(BC_STEPS // 30), "--val-samples", "512", "--save-model", *BC_RECIPE],
+                 "bc mlp tuning": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "5", "--num-eval-envs", "16", "--val-interval", "1000",
+                                   "--no-sensor-failure", "--no-dynamics-change"],  # the MLP's budget, 5 seeds, the standard task
                  "bc mlp equal budget": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
                                          str(BC_STEPS // 30), "--save-model"],  # the MLP's recipe at the transformers' steps and batch
                  "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "8"],
@@ -452,15 +457,20 @@ def plan(args: Args):
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
             budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
+            if budget and name == "downstream_bc.py" and baseline == "mlp" and d in MLP_LAYERS:
+                budget = [*budget, "--mlp-layers", str(MLP_LAYERS[d])]
             key = None if baseline == "mlp" else next((k for k in checkpoints if k[:2] == (obj, dom) and (dom != "all" or k[2] == epochs_study)), "missing")
             if task not in tasks or budget is None or key == "missing":
                 continue
             policy = baseline if baseline != "none" else f"{obj}-{dom}-{tag(key[2])}-{ft}"
             downstream(f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", name, d, f"study-{task}-{policy}", ft,
                        baseline, budget, key, [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"])
+        for layers in MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ():  # the MLP's depth, chosen per domain
+            downstream(f"downstream_bc {d}: mlp tuning {layers} x 256", "downstream_bc.py", d, f"study-bc-mlp-tuning-{layers}x256", "full", "mlp",
+                       [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers), "--mlp-hidden", "256"], None, [])
         if "bc" in tasks and b["downstream"].get("bc mlp equal budget"):  # the MLP at the transformers' samples: how much of its lead is its budget
             downstream(f"downstream_bc {d}: mlp at the transformers' budget", "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp",
-                       b["downstream"]["bc mlp equal budget"], None, [])
+                       b["downstream"]["bc mlp equal budget"] + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
         for epochs in curve:  # the budget curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
             downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
                        "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"])
@@ -537,7 +547,7 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    valid = ("pretrain", "pretrain-budget", "zeroshot", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
+    valid = ("pretrain", "pretrain-budget", "zeroshot", "mlp-tuning", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
     if unknown := [t for t in args.tasks.split(",") if t not in valid]:
         raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:

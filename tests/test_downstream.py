@@ -148,6 +148,42 @@ def test_rollout_windows_match_the_training_windows(hopper_env):
     assert last["tokens"][0, n - spec.obs_dim + 2] != tok.encode(np.zeros(1))[0]
 
 
+def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
+    """--sensor-value: exactly the failed coordinate reads the value, at every step: in the MLP's input (zero, mean) and in every
+    state of the transformer's window (mask)."""
+    reset, step = hopper_env
+    spec, tok, H = common.DOMAINS["hopper"], common.Tokenizer(), 30
+    keep = D.sensor_mask(np.array([-1, 2, -1]), spec.obs_dim)  # env 1's sensor 2 fails
+    mean = torch.linspace(0.5, 1.5, spec.obs_dim)
+    seen = {}
+    for value, fill in (("zero", 0.0), ("mean", mean)):
+        obs_seen = []
+
+        def policy(obs=None):  # plays the same actions whatever it reads: the trajectories agree between the two runs
+            obs_seen.append(obs.clone())
+            return torch.zeros(len(obs), 3) + 0.1
+        D.rollout(policy, reset, step, keep, 7, H, spec, tok, None, "cpu", fill=fill)
+        seen[value] = torch.stack([o[:2] for o in obs_seen if len(o) == 3])  # (T, 2 envs, K) while all three live
+    for t in range(len(seen["zero"])):
+        assert seen["zero"][t, 1, 2] == 0.0 and seen["mean"][t, 1, 2] == mean[2]  # the failed coordinate, at every step
+        others = [k for k in range(spec.obs_dim) if k != 2]
+        assert torch.equal(seen["zero"][t, 1, others], seen["mean"][t, 1, others]) and torch.equal(seen["zero"][t, 0], seen["mean"][t, 0])
+    assert seen["zero"][:, 0, 2].abs().sum() > 0  # env 0's sensor 2 still reads the world
+    policy = Recorder(3, H)
+
+    def windows(tokens, first, ends):
+        policy.envs = ends // H
+        return common.cut_windows(tokens, first, ends, "hopper", tok, 128)
+    D.rollout(policy, reset, step, keep, 5, H, spec, tok, windows, "cpu", mask_failed=True)
+    last, envs = policy.seen[-1]
+    for row, env in enumerate(envs.tolist()):
+        states = last["kinds"][row] == common.KIND_STATE
+        failed = states & (last["components"][row] == 3)  # sensor 2: component 3
+        assert failed.sum() >= 2  # several steps in the window
+        assert (last["tokens"][row][failed] == tok.mask_token).all() == (env == 1)
+        assert not (last["tokens"][row][states & ~failed] == tok.mask_token).any()  # no other coordinate is masked
+
+
 @pytest.fixture(scope="module")
 def tiny_checkpoint(synthetic_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("pre")
@@ -272,6 +308,8 @@ def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
     (["--checkpoint", "CKPT", "--gravities", "1.0", "-4"], "must be positive"),
     (["--baseline", "none"], "--checkpoint is needed"),
     (["--checkpoint", "CKPT", "--mlp-input", "bins"], "--mlp-input is the raw MLP's"),
+    (["--baseline", "mlp", "--sensor-value", "mask"], "--sensor-value mask needs a component-level checkpoint"),
+    (["--checkpoint", "CKPT", "--sensor-value", "nan"], "unknown --sensor-value"),
 ])
 def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
     argv = [str(tiny_checkpoint) if a == "CKPT" else a for a in argv]

@@ -170,6 +170,9 @@ def test_tiny_run_checkpoint_rebuilds_a_modality_model(script, synthetic_data, t
     assert rep.shape == (32,) and torch.isfinite(rep).all() and w["kinds"][0, int(w["length"][0]) - 1] == common.KIND_STATE
     records = [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
     assert records[-1]["step"] == ckpt["step"] and np.isfinite(records[-1]["val/loss"])
+    refused = run_script("downstream_bc.py", "--checkpoint", str(run_dir / "checkpoint.pt"), "--domain", "hopper", "--data-dir", str(synthetic_data),
+                         "--sensor-value", "mask", "--wandb-mode", "disabled", cwd=tmp_path)  # a modality-level model has no MASK token per sensor
+    assert refused.returncode != 0 and "--sensor-value mask needs a component-level checkpoint" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_torchrun_two_processes_modality(synthetic_data, tmp_path):
