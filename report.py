@@ -58,6 +58,8 @@ class Args:
     """seed of the bootstrap"""
     exp_prefix: str = ""
     """only runs whose configured --exp-name starts with this (study.py: "study-"); empty: every run"""
+    curve_dirs: tuple[str, ...] = ()
+    """the pre-training budget curve's own runs (study.py: its budgets other than the study's): read by the curve's table and figures only"""
     run_dirs: tuple[str, ...] = ()
     """only the runs in these folders (study.py: the runs its plan's steps were recognised in, so a run the plan no longer asks for, such
     as one on an earlier pre-training budget, stays out); empty: every run under --runs"""
@@ -101,8 +103,10 @@ def load_runs(root: str, exp_prefix: str = "", run_dirs=()):
         method = "mlp on bins" if method == "mlp" and run.get("args", {}).get("mlp_input", "raw") != "raw" else method  # a control: in no MLP cell
         curves = run.get("held_out_curves", {})
         def row(method, task, variant, seed, score, **policy):
+            a = run.get("args", {})
             return dict(algorithm=run["algorithm"], domain=run["domain"], method=method, task=task, variant=variant, seed=seed, score=score, run=path,
-                        exp_name=run.get("args", {}).get("exp_name", ""),
+                        exp_name=a.get("exp_name", ""), checkpoint=a.get("checkpoint"), sensor_value=a.get("sensor_value", "zero"),
+                        mlp_layers=a.get("mlp_layers", 3), num_steps=a.get("num_steps"), batch_size=a.get("batch_size"),
                         **(dict(objective=None, tokenization=None, finetune=None, multi_domain=None, held_out_mse=None, held_out_mse_own=None, curve=None,
                                 recipe=None) | policy))
         for s in run["scores"]:
@@ -124,6 +128,169 @@ def load_runs(root: str, exp_prefix: str = "", run_dirs=()):
         if z.get("args", {}).get("exp_name", "").startswith(exp_prefix):
             zeroshot.append(z)
     return rows, zeroshot
+
+
+KINDS = {"study-pretrain-budget-": "curve", "study-bc-mlp-tuning-": "mlp-tuning", "study-bc-mlp-equal-budget": "control", "study-sensor-": "sensor"}
+"""exp-name prefixes of study.py's runs that answer their own question: each goes to its own table, to no other table or figure"""
+
+
+def pretraining_runs(root: str, run_dirs=()):
+    """[(run folder, config, metrics records)] of the pre-training runs in `run_dirs` (every one under `root` when empty)."""
+    folders = run_dirs or sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "metrics.jsonl"), recursive=True))
+    out = []
+    for run in folders:
+        config, metrics = os.path.join(run, "config.json"), os.path.join(run, "metrics.jsonl")
+        if os.path.exists(config) and os.path.exists(metrics) and "objective" in (c := json.load(open(config))):
+            out.append((run, c, [json.loads(line) for line in open(metrics) if line.strip()]))
+    return out
+
+
+def embedding_diagnostics(checkpoint: str):
+    """What pre-training made of the value-bin embeddings of a component-level checkpoint (the bins share one embedding table across
+    components): their mean norm against the initialisation's, the cosine between adjacent bins ((bins - 1,); its mean), the cosine
+    between every two bins ((bins, bins)), and how often the pre-training data visits each bin ((bins,) fraction of value tokens, from
+    the checkpoint's --data-dir when it is there). None for a modality-level checkpoint."""
+    import torch
+
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if ckpt.get("tokenization") != "component":
+        return None
+    bins = ckpt["model_config"].get("num_bins", 1024)
+    unit = torch.nn.functional.normalize(ckpt["model"]["tok_emb.weight"][:bins].float(), dim=1)
+    adjacent = (unit[:-1] * unit[1:]).sum(1).numpy()
+    usage = None
+    data_dir = ckpt.get("args", {}).get("data_dir")
+    if data_dir and all(os.path.exists(os.path.join(data_dir, f"{d}.npz")) for d in ckpt["domains"]):
+        import common
+
+        tok, counts = common.Tokenizer(**ckpt["tokenizer"]), np.zeros(bins)
+        for d in ckpt["domains"]:
+            with np.load(os.path.join(data_dir, f"{d}.npz")) as f:
+                counts += np.bincount(common.step_tokens(tok, f["observations"], f["actions"]).ravel().astype(np.int64), minlength=bins)[:bins]
+        usage = counts / counts.sum()
+    weights = ckpt["model"]["tok_emb.weight"][:bins].float()
+    return {"bin_norm": float(weights.norm(dim=1).mean()), "init_norm": 0.02 * weights.shape[1] ** 0.5, "zero_bin": bins // 2, "adjacent": adjacent,
+            "adjacent_mean": float(adjacent.mean()), "similarity": (unit @ unit.T).numpy(), "usage": usage}
+
+
+def curve_points(pre_runs, rows, zeroshot):
+    """The pre-training budget curve: [(epochs, run, steps, final val CE, marginal CE, {AP/FP/IP: MSE}, BC seed 1 {standard score,
+    sensor failure and dynamics change means, held-out MSE})] of the multi-domain C-BERT runs, by epochs."""
+    points = []
+    for run, config, records in pre_runs:
+        if config["objective"] != "c-bert" or config["args"].get("domains") != "all" or config["args"].get("steps"):
+            continue
+        val = [r for r in records if "val/loss" in r]
+        if not val or val[-1]["step"] < config["total_steps"]:
+            continue  # not finished
+        ckpt = os.path.join(run, "checkpoint.pt")
+        zs = {}
+        for z in zeroshot:
+            if z.get("checkpoint") and os.path.abspath(z["checkpoint"]) == os.path.abspath(ckpt):
+                for key, r in z["results"].items():
+                    if key.endswith("/modality"):
+                        zs.setdefault(key.split("/")[1], []).append(r["model"]["mse_mu_law"]["mean"])
+        bc = [r for r in rows if r["checkpoint"] and os.path.abspath(r["checkpoint"]) == os.path.abspath(ckpt) and r["method"] == "pretrained"
+              and r["finetune"] == "full" and r["seed"] == 1 and r["algorithm"] == "bc" and r["sensor_value"] == "zero"]
+        bc_out = {k: float(np.mean([r["score"] for r in bc if r["task"] == k])) for k in ("standard", "sensor_failure", "dynamics_change") if any(r["task"] == k for r in bc)}
+        held = [r["held_out_mse"] for r in bc if r["task"] == "standard" and r["held_out_mse"] is not None]
+        bc_out |= {"held_out_mse": held[0]} if held else {}
+        points.append((float(config["args"]["epochs"]), run, config["total_steps"], val[-1]["val/loss"], val[-1].get("val/marginal_ce"),
+                       {t: float(np.mean(v)) for t, v in zs.items()}, bc_out))
+    best = {}
+    for p in sorted(points, key=lambda p: (p[0], p[1])):
+        best[p[0]] = p  # of two runs at one budget, the later folder
+    return [best[e] for e in sorted(best)]
+
+
+def curve_table(points, diagnostics):
+    """Markdown of the pre-training budget curve, after a blank line; empty without points."""
+    if not points:
+        return ""
+    lines = ["", "## Pre-training budget curve: C-BERT on all four domains", "",
+             "Each budget is its own run with the study's schedule for its length (warm-up, cosine decay to 10%). Validation CE against the "
+             "marginal (each component's bin frequencies); zero-shot MSE of the modality predictions in mu-law space, mean over domains; hopper BC, "
+             "C-BERT fully fine-tuned, seed 1, the study's recipe: held-out action MSE (open loop) and closed-loop scores (16 rollouts per setting). "
+             "A doubling is flat when it lowers validation CE by under 2% and the BC held-out error by under 3%. Bin embeddings: mean norm of the "
+             "1024 value-bin embeddings (initialisation: 0.02 x sqrt(width)) and the mean cosine between adjacent bins' embeddings "
+             "(bin_embeddings.png draws both along the bins).", "",
+             "| Epochs | Steps | Val CE (marginal) | vs half | AP | FP | IP | BC held-out | vs half | BC standard | sensor failure | gravity | bin norm | adjacent cosine | flat |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    prev = {}
+    for epochs, run, steps, ce, marginal, zs, bc in points:
+        half = prev.get(epochs / 2)
+        dce = (ce / half[3] - 1) if half else None
+        dbc = (bc["held_out_mse"] / half[6]["held_out_mse"] - 1) if half and "held_out_mse" in bc and "held_out_mse" in half[6] else None
+        flat = "—" if dce is None or dbc is None else ("yes" if dce > -0.02 and dbc > -0.03 else "no")
+        d = diagnostics.get(run)
+        fmt = lambda v, f="{:.4f}": "—" if v is None else f.format(v)  # noqa: E731
+        lines.append(f"| {epochs:g} | {steps} | {ce:.3f} ({fmt(marginal, '{:.3f}')}) | {fmt(dce, '{:+.1%}')} | " + " | ".join(fmt(zs.get(t)) for t in ("AP", "FP", "IP"))
+                     + f" | {fmt(bc.get('held_out_mse'))} | {fmt(dbc, '{:+.1%}')} | " + " | ".join(fmt(bc.get(k), "{:.3f}") for k in ("standard", "sensor_failure", "dynamics_change"))
+                     + f" | {fmt(d and d['bin_norm'], '{:.3f}')} | {fmt(d and d['adjacent_mean'], '{:.3f}')} | {flat} |")
+        prev[epochs] = (epochs, run, steps, ce, marginal, zs, bc)
+    return "\n".join(lines) + "\n"
+
+
+def sensor_protocol_table(rows, sensor_rows, reps, seed):
+    """Markdown of the sensor-failure score under each failed-sensor value (zero: the study's own runs; mean, mask: --load-model runs)."""
+    if not sensor_rows:
+        return ""
+    lines = ["", "## Sensor failure, three ways", "",
+             "Mean expert-normalised score over the 11 sensor failures [95% CI], the same saved policies evaluated with the failed sensor "
+             "reading 0 (the paper's protocol), its dataset mean, or the MASK token (component level only) at every step of the episode.", "",
+             "| Domain | Policy | zero | mean | mask |", "| --- | --- | --- | --- | --- |"]
+    both = select(rows, task="sensor_failure", algorithm="bc") + select(sensor_rows, task="sensor_failure", algorithm="bc")
+    for domain in DOMAINS:
+        for label, group in sorted(groups_of(select(both, domain=domain)).items()):
+            cells = []
+            for value in ("zero", "mean", "mask"):
+                m = score_matrix(select(group, sensor_value=value))
+                cells.append(cell(None if m is None else estimate(m, "mean", reps, seed)))
+            if any(c != "—" for c in cells[1:]):
+                lines.append(f"| {domain} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def mlp_tuning_table(tuning_rows, reps, seed):
+    """Markdown of the raw MLP's depth per domain: the standard task's score over the tuning's seeds, the held-out error; the higher mean chosen."""
+    if not tuning_rows:
+        return ""
+    lines = ["", "## The raw MLP's depth per domain", "",
+             "Behaviour cloning, 20000 steps of batch 256, the standard task, 16 rollouts per seed: mean score [95% CI] and held-out action MSE; "
+             "the depth with the higher mean score is the study's for that domain (study.py's `MLP_LAYERS`).", "",
+             "| Domain | Hidden layers of 256 | Seeds | Standard score | Held-out MSE | chosen |", "| --- | --- | --- | --- | --- | --- |"]
+    for domain in DOMAINS:
+        found = {}
+        for layers in sorted({r["mlp_layers"] for r in select(tuning_rows, domain=domain)}):
+            group = select(tuning_rows, domain=domain, mlp_layers=layers, task="standard")
+            if (m := score_matrix(group)) is not None:
+                found[layers] = (estimate(m, "mean", reps, seed), m.shape[0], np.mean([r["held_out_mse"] for r in group if r["held_out_mse"] is not None]))
+        for layers, (est, n, mse) in found.items():
+            chosen = "yes" if len(found) > 1 and layers == max(found, key=lambda k: found[k][0][0]) else ""
+            lines.append(f"| {domain} | {layers} | {n} | {cell(est)} | {mse:.4f} | {chosen} |")
+    return "\n".join(lines) + "\n"
+
+
+def control_table(rows, control_rows, reps, seed):
+    """Markdown of the raw MLP at the transformers' BC budget beside the MLP at its own and the fully fine-tuned C-BERT."""
+    if not control_rows:
+        return ""
+    lines = ["", "## The raw MLP at the transformers' budget", "",
+             "The same MLP and recipe trained for the transformers' steps and batch, against its own budget and C-BERT full fine-tuning: "
+             "mean score [95% CI] per task, held-out action MSE.", "",
+             "| Domain | Policy | Steps x batch | Seeds | Standard | Sensor failure | Dynamics change | Held-out MSE |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for domain in DOMAINS:
+        if not select(control_rows, domain=domain):
+            continue
+        for label, group in (("raw MLP", select(rows, domain=domain, method="mlp", algorithm="bc")), ("raw MLP", select(control_rows, domain=domain, algorithm="bc")),
+                             ("c-bert full", select(rows, domain=domain, method="pretrained", objective="c-bert", finetune="full", multi_domain=True, algorithm="bc"))):
+            if not group:
+                continue
+            cells = [cell(None if (m := score_matrix(select(group, task=t))) is None else estimate(m, "mean", reps, seed)) for t in ("standard", "sensor_failure", "dynamics_change")]
+            mse = [r["held_out_mse"] for r in group if r["task"] == "standard" and r["held_out_mse"] is not None]
+            lines.append(f"| {domain} | {label} | {group[0]['num_steps']} x {group[0]['batch_size']} | {len({r['seed'] for r in group})} | " + " | ".join(cells)
+                         + (f" | {np.mean(mse):.4f} |" if mse else " | — |"))
+    return "\n".join(lines) + "\n"
 
 
 def recipe_label(args: dict) -> str:
@@ -439,9 +606,11 @@ def zeroshot_table(zeroshot):
     return "\n".join(lines) + "\n"
 
 
-def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
+def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), points=(), diagnostics=None):
     """Figures 2a, 2b, 3a, 3b (the reference policies as black lines), the held-out BC curves and the
-    downstream budget curves (`budget_rows`) as PNG files; methods without runs are left out of a figure."""
+    downstream budget curves (`budget_rows`), the pre-training budget curve (`points`, `diagnostics`: `curve_points`, `embedding_diagnostics`),
+    the per-sensor heatmap and the aggregate over domains as PNG files; methods without runs are left out of a figure."""
+    diagnostics = diagnostics or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -547,6 +716,86 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=()):
         ax.set_title("Downstream budget: held-out error of longer BC runs")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_budget.png"), dpi=100), plt.close(fig)
         written.append("bc_budget.png")
+    # the pre-training budget curve: validation CE, zero-shot error and hopper BC against epochs
+    if points:
+        fig, axes = plt.subplots(1, 3, figsize=(12, 3.3))
+        epochs = [p[0] for p in points]
+        axes[0].plot(epochs, [p[3] for p in points], marker="o")
+        axes[0].set_ylabel("validation CE")
+        for task in ("AP", "FP", "IP"):
+            axes[1].plot(epochs, [p[5].get(task, np.nan) for p in points], marker="o", label=task)
+        axes[1].set_ylabel("zero-shot MSE, mu-law space"), axes[1].legend(fontsize=7)
+        axes[2].plot(epochs, [p[6].get("held_out_mse", np.nan) for p in points], marker="o", color="C3", label="held-out MSE")
+        axes[2].set_ylabel("BC held-out action MSE (seed 1)")
+        twin = axes[2].twinx()
+        for k, style in (("standard", "-"), ("sensor_failure", "--"), ("dynamics_change", ":")):
+            twin.plot(epochs, [p[6].get(k, np.nan) for p in points], marker=".", color="C2", linestyle=style, label=k.replace("_", " "))
+        twin.set_ylabel("BC score (seed 1)"), twin.legend(fontsize=6, loc="upper right")
+        for ax in axes:
+            ax.set_xscale("log", base=2), ax.set_xlabel("pre-training epochs"), ax.set_xticks(epochs, [f"{e:g}" for e in epochs])
+        fig.suptitle("Pre-training budget curve: C-BERT, all four domains"), fig.tight_layout()
+        fig.savefig(os.path.join(out, "pretraining_curve.png"), dpi=100), plt.close(fig)
+        written.append("pretraining_curve.png")
+    # what the bin embeddings became at each budget: adjacent bins' cosine along the bins beside how often the data visits them, and
+    # the cosine between every two bins; the bin of 0 (the paper's failed-sensor value) marked in both
+    if diags := [(p[0], diagnostics[p[1]]) for p in points if diagnostics.get(p[1])]:
+        fig, axes = plt.subplots(len(diags), 2, figsize=(11, 3.2 * len(diags)), squeeze=False)
+        for (epochs, d), (left, right) in zip(diags, axes):
+            left.plot(np.arange(1, len(d["adjacent"]) + 1), d["adjacent"], lw=0.6, color="C0", label="cos(bin, bin - 1)")
+            left.axvline(d["zero_bin"], color="k", linestyle="--", lw=1, label=f"bin of 0 ({d['zero_bin']})")
+            left.set_ylim(-0.4, 1.0), left.set_xlabel("bin index"), left.set_ylabel("cosine of adjacent bins", color="C0")
+            if d["usage"] is not None:
+                twin = left.twinx()
+                twin.fill_between(np.arange(len(d["usage"])), d["usage"], color="C1", alpha=0.35, lw=0)
+                twin.set_yscale("log"), twin.set_ylim(1e-7, 1), twin.set_ylabel("share of the data's tokens", color="C1")
+            left.legend(fontsize=6, loc="lower left")
+            left.set_title(f"{epochs:g} epochs: adjacent bins (mean norm {d['bin_norm']:.3f}, init {d['init_norm']:.3f})", fontsize=9)
+            im = right.imshow(d["similarity"], vmin=-1, vmax=1, cmap="RdBu_r", origin="lower")
+            right.axvline(d["zero_bin"], color="k", lw=0.6), right.axhline(d["zero_bin"], color="k", lw=0.6)
+            right.set_title(f"{epochs:g} epochs: cosine between every two bins (lines: the bin of 0)", fontsize=9)
+            fig.colorbar(im, ax=right, fraction=0.046)
+        fig.tight_layout(), fig.savefig(os.path.join(out, "bin_embeddings.png"), dpi=90), plt.close(fig)
+        written.append("bin_embeddings.png")
+    # which failed sensor hurts which policy: the score per sensor, domain by domain
+    sensor = select(rows, task="sensor_failure", algorithm="bc")
+    if panels := [(d, g) for d in DOMAINS if (g := groups_of(select(sensor, domain=d)))]:
+        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 1, 0.45 * max(len(g) for _, g in panels) + 2.2), squeeze=False)
+        for ax, (domain, groups) in zip(axes[0], panels):
+            labels = sorted(groups)
+            from common import DOMAINS as SPECS
+
+            names = SPECS[domain].obs_names
+            sensors = sorted({int(r["variant"].split("_")[1]) for r in select(sensor, domain=domain)})
+            grid = np.array([[np.mean([r["score"] for r in groups[lab] if r["variant"] == f"sensor_{i}"] or [np.nan]) for i in sensors] for lab in labels])
+            im = ax.imshow(grid, vmin=0, vmax=max(1.0, np.nanmax(grid)), cmap="viridis", aspect="auto")
+            ax.set_xticks(range(len(sensors)), [names[i] for i in sensors], rotation=90, fontsize=6)
+            ax.set_yticks(range(len(labels)), labels, fontsize=7), ax.set_title(domain)
+            for (i, j), v in np.ndenumerate(grid):
+                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=5, color="w" if v < 0.5 else "k")
+        fig.colorbar(im, ax=axes[0].tolist(), fraction=0.02, label="expert-normalised score (mean over seeds)")
+        fig.suptitle("Sensor failure: the score with each sensor failed (reading 0)")
+        fig.savefig(os.path.join(out, "sensor_heatmap.png"), dpi=100, bbox_inches="tight"), plt.close(fig)
+        written.append("sensor_heatmap.png")
+    # Figure 2a-style aggregate over every domain and task: IQM per policy, and the performance profiles of every run
+    kinds = {"component level (C-BERT full)": dict(method="pretrained", objective="c-bert", finetune="full", multi_domain=True),
+             "modality level (MTM full)": dict(method="pretrained", objective="mtm", finetune="full", multi_domain=True),
+             "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")}
+    mats = {k: m for k, want in kinds.items() if (m := score_matrix(select(rows, **want))) is not None}
+    if len({r["domain"] for r in rows if r["method"] == "pretrained"}) > 1 and mats:
+        fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.6))
+        est = {k: estimate(m, "iqm", reps, seed) for k, m in mats.items()}
+        names = list(est)
+        left.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T, color=[f"C{i}" for i in range(len(names))])
+        left.set_xlabel("IQM of expert-normalised score (95% stratified bootstrap CI)"), left.set_title("Every domain and task", fontsize=9)
+        np.random.seed(seed)
+        profiles, cis = rly.create_performance_profile(mats, taus, reps=reps)
+        for i, k in enumerate(mats):
+            right.plot(taus, profiles[k], color=f"C{i}", label=k)
+            right.fill_between(taus, cis[k][0], cis[k][1], color=f"C{i}", alpha=0.15)
+        right.set_xlabel("expert-normalised score τ"), right.set_ylabel("fraction of runs with score > τ"), right.legend(fontsize=7)
+        fig.suptitle(f"Aggregate over {', '.join(sorted({r['domain'] for r in rows}))}"), fig.tight_layout()
+        fig.savefig(os.path.join(out, "aggregate.png"), dpi=100), plt.close(fig)
+        written.append("aggregate.png")
     # the fine-tuning recipes: held-out error against steps, mean over seeds
     if curves := recipe_curves(recipe_rows):
         fig, ax = plt.subplots(figsize=(7, 4))
@@ -658,19 +907,26 @@ if __name__ == "__main__":
         print(md + f"-> {os.path.join(args.out, 'datasets.md')}, {os.path.join(args.out, 'learning_curves.png')}")
         raise SystemExit(0)
     rows, zeroshot = load_runs(args.runs, args.exp_prefix, args.run_dirs)
+    curve_rows, curve_zeroshot = load_runs(args.runs, args.exp_prefix, args.curve_dirs) if args.curve_dirs else ([], [])
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
-    kind = ["budget" if args.bc_budget and r["exp_name"].startswith(args.bc_budget) else "recipe" if args.recipe and r["exp_name"].startswith(args.recipe)
-            else "study" for r in rows]
-    budget_rows, recipe_rows, rows = ([r for r, k in zip(rows, kind) if k == want] for want in ("budget", "recipe", "study"))
+    prefixes = {**({args.bc_budget: "budget"} if args.bc_budget else {}), **({args.recipe: "recipe"} if args.recipe else {}), **KINDS}
+    kind = [next((k for p, k in prefixes.items() if r["exp_name"].startswith(p)), "study") for r in rows]
+    parts = {want: [r for r, k in zip(rows, kind) if k == want] for want in ("budget", "recipe", "curve", "mlp-tuning", "control", "sensor", "study")}
+    rows = parts["study"]
+    pre = pretraining_runs(args.runs, [*args.run_dirs, *args.curve_dirs])
+    points = curve_points(pre, rows + parts["curve"] + curve_rows, zeroshot + curve_zeroshot)
+    diagnostics = {p[1]: embedding_diagnostics(os.path.join(p[1], "checkpoint.pt")) for p in points if os.path.exists(os.path.join(p[1], "checkpoint.pt"))}
     os.makedirs(args.out, exist_ok=True)
-    md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot) + bc_budget_table(budget_rows, rows)
-          + recipe_table(recipe_rows, args.reps, args.seed))
+    md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
+          + curve_table(points, diagnostics) + bc_budget_table(parts["budget"], rows) + recipe_table(parts["recipe"], args.reps, args.seed)
+          + mlp_tuning_table(parts["mlp-tuning"], args.reps, args.seed) + control_table(rows, parts["control"], args.reps, args.seed)
+          + sensor_protocol_table(rows, parts["sensor"], args.reps, args.seed))
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
-    written = figures(rows, zeroshot, args.out, args.reps, args.seed, budget_rows, recipe_rows)
+    written = figures(rows, zeroshot, args.out, args.reps, args.seed, parts["budget"], parts["recipe"], points, diagnostics)
     print(md)
-    print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len({r['run'] for r in budget_rows})} downstream budget runs, "
-          f"{len({r['run'] for r in recipe_rows})} recipe runs, "
+    print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len({r['run'] for r in parts['budget']})} downstream budget runs, "
+          f"{len({r['run'] for r in parts['recipe']})} recipe runs, {len(points)} points of the pre-training budget curve, "
           f"{len(zeroshot)} zero-shot runs -> "
           f"{os.path.join(args.out, 'tables.md')}, {', '.join(written) or 'no figures'}")

@@ -485,9 +485,12 @@ def plan(args: Args):
             for recipe, extra in recipes.items():
                 downstream(f"downstream_bc {d} recipe: {recipe}", "downstream_bc.py", d, f"study-recipe-{recipe}", "full", "none", [*flags, *extra], key,
                            ["pretrain c-bert on all"])
-    done_runs = [st.run for st in steps if st.state == "done" and st.run]
+    curve_step = lambda st: " budget " in st.name and st.name.split(":")[0].endswith(" epochs")  # noqa: E731 - the curve's own budgets
+    done_runs = [st.run for st in steps if st.state == "done" and st.run and not curve_step(st)]
+    curve_runs = [st.run for st in steps if st.state == "done" and st.run and curve_step(st)]
     steps.append(Step("report", [sys.executable, script("report.py"), "--runs", runs_dir, "--out", args.report_dir, "--exp-prefix", "study-",
-                                 *(["--run-dirs", *done_runs] if done_runs else [])], "always", [step.name for step in steps], "report"))
+                                 *(["--run-dirs", *done_runs] if done_runs else []), *(["--curve-dirs", *curve_runs] if curve_runs else [])],
+                      "always", [step.name for step in steps], "report"))
     return steps
 
 
@@ -509,10 +512,16 @@ def job_command(step: Step, gpus: int) -> list:
 
 def shown(cmd: list) -> str:
     """A command as the study prints it: the report's list of run folders counted, not spelled out."""
-    if "--run-dirs" in cmd:
-        i = cmd.index("--run-dirs")
-        cmd = cmd[: i + 1] + [f"<{len(cmd) - i - 1} run folders: the steps done>"]
-    return " ".join(cmd[1:])
+    out, i = [], 0
+    while i < len(cmd):
+        out.append(cmd[i])
+        if cmd[i] in ("--run-dirs", "--curve-dirs"):
+            j = next((k for k in range(i + 1, len(cmd)) if cmd[k].startswith("--")), len(cmd))
+            out.append(f"<{j - i - 1} run folders: the steps done>")
+            i = j
+            continue
+        i += 1
+    return " ".join(out[1:])
 
 
 def run_local(args: Args):
