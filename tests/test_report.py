@@ -292,3 +292,68 @@ def test_animation_tiles_labelled_videos_and_holds_an_ended_episode(tmp_path):
     assert np.abs(bottom[3] - bottom[2]).max() > 0  # "ended" is written under it
     bad = run_script("report.py", "--animate", f"x={tmp_path / 'missing.mp4'}", "--out", str(tmp_path), cwd=str(tmp_path))
     assert bad.returncode != 0 and "LABEL=VIDEO pairs of existing files" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_every_domain_fills_its_table1_cells_and_the_heatmap_and_aggregate_are_drawn(tmp_path):
+    """Synthetic runs on all four domains: each domain's Table 1 cells hold its own runs, the MLP's tuning and control runs stay out of them,
+    and the per-sensor heatmap and the aggregate over domains are written."""
+    rng = np.random.default_rng(5)
+    runs, expected = tmp_path / "runs", {}
+    for i, domain in enumerate(report.DOMAINS):
+        for name, kw in (("bert", {}), ("mtm", dict(objective="mtm", tokenization="modality")), ("mlp", dict(baseline="mlp"))):
+            scores = {k: v * 0.5 + 0.1 * i for k, v in sensor_scores(rng).items()}
+            write_run(runs, f"{domain}-{name}", "bc", domain, scores=scores, **kw)
+            expected[(domain, name)] = np.mean([v for (t, _, _), v in scores.items() if t == "sensor_failure"])
+        write_run(runs, f"{domain}-tune", "bc", domain, baseline="mlp", scores={("standard", "standard", 1): 9.0}, exp_name="study-bc-mlp-tuning-2x256",
+                  extra={"args": {"exp_name": "study-bc-mlp-tuning-2x256", "mlp_layers": 2}})
+        write_run(runs, f"{domain}-td3", "td3bc", domain, baseline="mlp", scores={("standard", "standard", s): 0.4 for s in (1, 2, 3)})
+    proc = run_script("report.py", "--runs", str(runs), "--out", str(tmp_path / "out"), "--reps", "200", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    md = (tmp_path / "out" / "tables.md").read_text()
+    for domain in report.DOMAINS:
+        line = next(x for x in section(md, "Table 1") if x.startswith(f"| {domain} | Sensor failure"))
+        cells = [c.strip() for c in line.split("|")[1:-1]]
+        assert [float(c.split(" ")[0]) for c in cells[2:5]] == [round(expected[(domain, k)], 3) for k in ("mlp", "mtm", "bert")], (domain, cells)
+        il = [c.strip() for c in next(x for x in section(md, "Table 1") if x.startswith(f"| {domain} | IL")).split("|")[1:-1]]
+        assert not il[2].startswith("9.000")  # the tuning run's score is in no Table 1 cell
+        assert next(x for x in section(md, "Table 1") if x.startswith(f"| {domain} | Off-RL")).split("|")[3].strip().startswith("0.400")
+    assert "| hopper | 2 | 1 | 9.000" in md  # the tuning's own table
+    for name in ("sensor_heatmap.png", "aggregate.png"):
+        assert (tmp_path / "out" / name).read_bytes()[:4] == b"\x89PNG", name
+
+
+def test_embedding_diagnostics_and_the_budget_curve_on_a_tiny_checkpoint(tmp_path):
+    import torch
+
+    import common
+
+    cfg = common.TransformerConfig(n_layer=1, n_head=2, n_embd=16, context_len=32)
+    torch.manual_seed(0)
+    model = common.Transformer(cfg)
+    with torch.no_grad():  # bins 100..199 made alike: their adjacent cosines are near 1, the rest near 0 (random)
+        model.tok_emb.weight[100:200] = model.tok_emb.weight[100] + 1e-3 * torch.randn(100, 16)
+    from dataclasses import asdict
+
+    run = tmp_path / "runs" / "all__study-c-bert-multi-e8__1__1"
+    run.mkdir(parents=True)
+    torch.save({"model": model.state_dict(), "model_config": asdict(cfg), "tokenizer": asdict(common.Tokenizer()), "domains": {}, "tokenization": "component",
+                "objective": "c-bert", "args": {}}, run / "checkpoint.pt")
+    d = report.embedding_diagnostics(str(run / "checkpoint.pt"))
+    assert d["adjacent"].shape == (1023,) and d["similarity"].shape == (1024, 1024) and d["zero_bin"] == 512
+    assert d["adjacent"][100:199].min() > 0.99 and abs(float(np.median(d["adjacent"][300:]))) < 0.3 and d["usage"] is None
+    assert abs(d["init_norm"] - 0.02 * 4) < 1e-9
+    for epochs, ce in ((4, 4.0), (8, 3.95)):  # two budgets of the curve: 8 epochs lowers CE by 1.25%, BC's held-out error by 1%: flat
+        r = tmp_path / "runs" / f"all__study-c-bert-multi-e{epochs}__1__2"
+        r.mkdir(exist_ok=True)
+        json.dump({"objective": "c-bert", "args": {"domains": "all", "epochs": epochs, "steps": 0}, "total_steps": 10 * epochs}, open(r / "config.json", "w"))
+        (r / "metrics.jsonl").write_text(json.dumps({"step": 10 * epochs, "val/loss": ce, "val/marginal_ce": 5.2}) + "\n")
+        write_run(tmp_path / "bc", f"bc{epochs}", "bc", "hopper", scores={("standard", "standard", 1): 1.0}, extra={"args": {
+            "exp_name": "study-pretrain-budget-bc", "checkpoint": str(r / "checkpoint.pt")}})
+        scores = json.load(open(tmp_path / "bc" / f"bc{epochs}" / "scores.json"))
+        scores["scores"][0]["held_out_mse"] = 0.1 if epochs == 4 else 0.099
+        json.dump(scores, open(tmp_path / "bc" / f"bc{epochs}" / "scores.json", "w"))
+    rows, _ = report.load_runs(str(tmp_path / "bc"))
+    points = report.curve_points(report.pretraining_runs(str(tmp_path / "runs")), rows, [])
+    assert [p[0] for p in points] == [4.0, 8.0] and points[1][6]["held_out_mse"] == 0.099
+    md = report.curve_table(points, {})
+    assert "| 8 | 80 | 3.950 (5.200) | -1.2% |" in md and md.rstrip().endswith("| yes |")
