@@ -80,13 +80,14 @@ class Args:
     objectives: str = "c-gpt,c-bert,mtm"
     """pre-training objectives to include, comma-separated (the paper's c-gpt, c-bert, c-mtm, c-smart, mtm, smart, or the OBJECTIVE of any other
     pasta_*.py beside study.py), or all (default: the three the study fine-tunes: component level causal and bidirectional, modality level)"""
-    tasks: str = "pretrain,pretrain-budget,zeroshot,mlp-tuning,bc,td3bc,bc-budget"
+    tasks: str = "pretrain,pretrain-budget,zeroshot,mlp-tuning,bc,td3bc,bc-budget,sensor-protocol"
     """parts of the study to include (the report always runs last). pretrain-budget: the pre-training budget curve, C-BERT pre-trained at each of
     the scale's `curve` epochs (the last only if the two before it are not flat), each evaluated zero-shot and fully fine-tuned (BC, seed 1);
     mlp-tuning: the raw MLP at 2 and 3 hidden layers of 256, 5 seeds, the standard task (its depth per domain: `MLP_LAYERS`);
     bc: C-BERT fully fine-tuned, last-layer and probed, no pre-training, every other objective fully fine-tuned, the raw MLP (at its own budget
     and at the transformers'); td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training, one seed at twice the
-    study's BC steps (is the study's budget flat?). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
+    study's BC steps (is the study's budget flat?); sensor-protocol: each saved BC policy evaluated with its failed sensor reading the
+    dataset mean, and MASK at the component level (`--load-model`; 'blocked' where the policies are not in the checkout). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
     steps: how the study's recipe was chosen, docs/results-history.md), budget (one longer C-GPT and C-BERT pre-training each, its kept checkpoints
     evaluated zero-shot), single-domain (C-BERT pre-trained on each downstream domain alone, fully fine-tuned: Table 2), controls (a probe
     on C-BERT's architecture with random weights)"""
@@ -485,12 +486,35 @@ def plan(args: Args):
             for recipe, extra in recipes.items():
                 downstream(f"downstream_bc {d} recipe: {recipe}", "downstream_bc.py", d, f"study-recipe-{recipe}", "full", "none", [*flags, *extra], key,
                            ["pretrain c-bert on all"])
+    if "sensor-protocol" in tasks:  # the saved BC policies evaluated with a failed sensor reading its dataset mean, or MASK (component level)
+        for st in [st for st in steps if st.stage == "downstream" and st.name.startswith("downstream_bc ") and "--save-model" in st.command
+                   and ": " in st.name and " budget" not in st.name.split(":")[0]]:
+            cmd = [c for c in st.command]
+            if "--resume" in cmd:
+                del cmd[cmd.index("--resume"): cmd.index("--resume") + 2]
+            modality = any(PRETRAIN.get(o) and pretraining_scripts(os.path.dirname(os.path.abspath(__file__)))[o][1] == "modality"
+                           for o in PRETRAIN if f": {o} (" in st.name)
+            for value in ("mean", "mask"):
+                if value == "mask" and (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp"):
+                    continue  # no MASK token for one sensor there: refused by the script
+                exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
+                base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
+                policies = st.run and glob.glob(os.path.join(st.run, "policy_seed*.pt"))
+                if st.state != "done" or not policies:
+                    note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; rerun that step)")
+                    steps.append(Step(f"{st.name.replace('downstream_bc ', 'sensor ' + value + ' ', 1)}", base, "blocked" if st.state == "done" else "todo",
+                                      [st.name], "downstream", None, note if st.state == "done" else ""))
+                    continue
+                full = [*base, "--load-model", st.run, "--sensor-value", value, "--no-dynamics-change"]
+                run, note = match_run(runs_dir, exp, full)
+                full, state = downstream_step(run, full)
+                steps.append(Step(f"{st.name.replace('downstream_bc ', 'sensor ' + value + ' ', 1)}", full, state, [st.name], "downstream", run, note))
     curve_step = lambda st: " budget " in st.name and st.name.split(":")[0].endswith(" epochs")  # noqa: E731 - the curve's own budgets
     done_runs = [st.run for st in steps if st.state == "done" and st.run and not curve_step(st)]
     curve_runs = [st.run for st in steps if st.state == "done" and st.run and curve_step(st)]
     steps.append(Step("report", [sys.executable, script("report.py"), "--runs", runs_dir, "--out", args.report_dir, "--exp-prefix", "study-",
                                  *(["--run-dirs", *done_runs] if done_runs else []), *(["--curve-dirs", *curve_runs] if curve_runs else [])],
-                      "always", [step.name for step in steps], "report"))
+                      "always", [step.name for step in steps if step.state != "blocked"], "report"))
     return steps
 
 
@@ -530,7 +554,7 @@ def run_local(args: Args):
     t0, ran = time.time(), set()
     while True:
         steps = plan(args)
-        todo = [(i, step) for i, step in enumerate(steps, 1) if step.state != "done" and step.name not in ran]
+        todo = [(i, step) for i, step in enumerate(steps, 1) if step.state not in ("done", "blocked") and step.name not in ran]
         if not todo:
             break
         i, (name, cmd) = todo[0][0], todo[0][1][:2]
@@ -556,7 +580,7 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    valid = ("pretrain", "pretrain-budget", "zeroshot", "mlp-tuning", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
+    valid = ("pretrain", "pretrain-budget", "zeroshot", "mlp-tuning", "sensor-protocol", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
     if unknown := [t for t in args.tasks.split(",") if t not in valid]:
         raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:

@@ -133,6 +133,10 @@ def launch_submitit(args, plan, job_command, missing_output):
                 if name in done or name in running or name in failed or name in skipped or name in elsewhere:
                     waiting |= name in elsewhere
                     continue
+                if steps[name].state == "blocked":  # it cannot run from this checkout (study.py says why)
+                    skipped.add(name)
+                    print(f"skipped {name}: {steps[name].note}", flush=True)
+                    continue
                 if any(d in failed or d in skipped for d in needs):
                     skipped.add(name)
                     print(f"skipped {name}: it needs {', '.join(d for d in needs if d in failed or d in skipped)}", flush=True)

@@ -43,8 +43,8 @@ def test_dry_run_lists_and_skips(tmp_path):
     default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
     # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned; BC of
     # C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM full, the raw MLP at its budget and at the transformers'; the MLP's
-    # TD3-BC; the two budget checks; the report
-    assert len(default) == 5 + 5 + 7 + 1 + 1 + 2 + 2 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
+    # TD3-BC; the two budget checks; the MLP at 2 and 3 x 256; the sensor protocol (mean for the 8 saved BC policies, MASK for the 5 component-level ones); the report
+    assert len(default) == 5 + 5 + 7 + 1 + 1 + 2 + 2 + 2 + 13 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
     assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")  # every step writes where the study looks
     cmds = {st.name: st.command for st in steps}
@@ -80,6 +80,13 @@ def test_dry_run_lists_and_skips(tmp_path):
     step = next(st for st in study.plan(args) if st.name == "downstream_bc hopper: mlp")
     assert step.state == "todo" and "--resume" not in step.command and step.run is None
     assert step.note == "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there, 20000 in the plan); a new run is planned"
+    sensor = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}  # the saved policies, under other sensor values
+    assert sensor["sensor mean hopper: c-bert (all, full)"].state == "blocked" and "not in this checkout" in sensor["sensor mean hopper: c-bert (all, full)"].note
+    assert "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor  # no MASK token per sensor there
+    full = next(r for r in runs.iterdir() if r.name.startswith("hopper__any-name"))
+    (full / "policy_seed1.pt").write_bytes(b"x")
+    step = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"]
+    assert step.state == "todo" and step.command[-5:] == ["--load-model", str(full), "--sensor-value", "mask", "--no-dynamics-change"]
     last = cmds["downstream_bc hopper: c-bert (all, last-layer)"]
     fake_run(runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"})  # one seed of three done
     budget_run = fake_pretrain(runs, cmds["pretrain c-bert budget"], 2500, 2500, stamp=128)
@@ -87,7 +94,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "24 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
+    assert "39 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
     assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
     assert "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there" in proc.stdout
     assert "--run-dirs <2 run folders: the steps done>" in proc.stdout
