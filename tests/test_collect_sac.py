@@ -62,6 +62,7 @@ def tiny_dataset(tmp_path_factory):
     return out, proc
 
 
+@pytest.mark.slow
 def test_the_expert_is_kept_and_rendered(tiny_dataset):
     """--save-model keeps each agent's actor beside the dataset; --capture-video renders the best agent's deterministic episode."""
     import imageio
@@ -77,6 +78,7 @@ def test_the_expert_is_kept_and_rendered(tiny_dataset):
     assert 0 < len(frames) <= 100 and frames[0].shape == (240, 320, 3) and f"{len(frames)} steps" in proc.stdout
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     out, _ = tiny_dataset
     d = np.load(out / "hopper.npz")
@@ -116,6 +118,7 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
         assert json.loads(str(f["info"]))["it"] * 8 == 1600
 
 
+@pytest.mark.slow
 def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path):
     """Kill a run right after its first checkpoint; the same command continues it to the uninterrupted run's very result."""
     reference, _ = tiny_dataset
@@ -145,6 +148,7 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_existing_output_is_refused(tiny_dataset):
     out, _ = tiny_dataset
     before = (out / "hopper.npz").read_bytes()
@@ -154,6 +158,7 @@ def test_existing_output_is_refused(tiny_dataset):
     assert not list(out.glob("*.tmp"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv, message", [
     (["--domains", "humanoid"], "unknown domain"),
     (["--total-timesteps", "0"], "--total-timesteps must be positive"),

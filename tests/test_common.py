@@ -404,6 +404,7 @@ def test_token_store_rejects_bad_datasets(tmp_path):
     assert not (tmp_path / "bad.tokens.json").exists()
 
 
+@pytest.mark.slow
 def test_token_store_built_by_several_processes_at_once(tmp_path):
     """Jobs that start together (study.py's submitit launcher) build one dataset's store side by side."""
     import os

@@ -45,6 +45,7 @@ def hopper_env():
     return D.make_eval_env(common.DOMAINS["hopper"], "positional", [1.0, 1.0, 4.0], 30)
 
 
+@pytest.mark.slow
 def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
     import jax
     import jax.numpy as jnp
@@ -59,6 +60,7 @@ def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
     assert np.abs(obs[2] - obs[0]).max() > 1e-2
 
 
+@pytest.mark.slow
 def test_the_time_limit_runs_in_the_evaluation_env(hopper_env):
     import jax
     import jax.numpy as jnp
@@ -87,6 +89,7 @@ class Recorder(nn.Module):
         return self.actions[self.t - 1][self.envs]
 
 
+@pytest.mark.slow
 def test_the_policy_runs_on_the_live_envs_only_and_scores_as_if_on_all(hopper_env):
     import jax
 
@@ -111,6 +114,7 @@ def test_the_policy_runs_on_the_live_envs_only_and_scores_as_if_on_all(hopper_en
     np.testing.assert_allclose(returns.numpy(), total, rtol=1e-6)  # summed in float32 there, float64 here
 
 
+@pytest.mark.slow
 def test_rollout_windows_match_the_training_windows(hopper_env):
     import jax
 
@@ -148,6 +152,7 @@ def test_rollout_windows_match_the_training_windows(hopper_env):
     assert last["tokens"][0, n - spec.obs_dim + 2] != tok.encode(np.zeros(1))[0]
 
 
+@pytest.mark.slow
 def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
     """--sensor-value: exactly the failed coordinate reads the value, at every step: in the MLP's input (zero, mean) and in every
     state of the transformer's window (mask)."""
@@ -213,6 +218,7 @@ def check_scores(out, seeds=(1, 2)):
     assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
 def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
     longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
@@ -236,6 +242,7 @@ def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
         assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("baseline", ["mlp", "scratch", "random"])
 def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
     argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline != "mlp" else [])
@@ -265,6 +272,7 @@ def test_the_mlp_on_bins_sees_the_observations_the_transformer_sees():
     assert (bins(obs=obs) - raw(obs=obs)).abs().max() > 1e-4
 
 
+@pytest.mark.slow
 def test_cached_representations_match_the_training_windows(tiny_checkpoint, synthetic_data):
     """Probing caches T(s) of every dataset step: row t must be the representation of the window ending at t."""
     encoder, ckpt = D.load_checkpoint(str(tiny_checkpoint))
@@ -293,6 +301,7 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
         assert torch.allclose(policy(trunk=trunk[ends], window={"valid": w["valid"], "length": w["length"]}), policy(window=w), atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
 def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
     _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
@@ -301,6 +310,7 @@ def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
     assert out["critic_input"] == ("representation" if "representation" in argv else "observation")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv, message", [
     (["--checkpoint", "missing.pt"], "not found"),
     (["--checkpoint", "CKPT", "--domain", "walker2d"], "not in the checkpoint"),
@@ -318,6 +328,7 @@ def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["downstream_bc.py", "downstream_td3bc.py"])
 def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthetic_data, tmp_path):
     """Killed (SIGKILL) while its second seed trains, then rerun with --resume: the scores and curves of an uninterrupted run."""
@@ -365,6 +376,7 @@ def run_downstream_dir(script, folder, argv):
     return json.load(open(run_dir / "scores.json")), run_dir
 
 
+@pytest.mark.slow
 def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
     """A real render (MuJoCo on EGL): one 240 x 320 RGB frame per recorded step, the hopper moving between them."""
     import imageio
@@ -389,6 +401,7 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
     assert len(imageio.mimread(str(tmp_path / "v" / "standard_seed1.mp4"))) == len(frames)
 
 
+@pytest.mark.slow
 def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
     argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--no-dynamics-change", "--num-sensors", "2", "--seeds", "1"]
     run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1")
@@ -405,6 +418,7 @@ def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data
     assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["downstream_bc", "downstream_td3bc"])
 def test_jax_is_told_not_to_preallocate_before_it_is_imported(name):
     """torch and JAX share one GPU in these scripts: the variable is set by the time the script's module is loaded, before jax is, unless set."""

@@ -18,6 +18,7 @@ def exported(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_shipped_hopper_round_trips_through_minari(exported, monkeypatch):
     import minari
 
@@ -46,6 +47,7 @@ def test_shipped_hopper_round_trips_through_minari(exported, monkeypatch):
     assert not [p for p in os.listdir(exported.parent) if p.startswith(".minari-export-")]  # no scratch left behind
 
 
+@pytest.mark.slow
 def test_existing_dataset_is_refused_then_replaced(exported, tmp_path):
     data = ["--data-dir", os.path.join(ROOT, "data", "demo"), "--domains", "hopper", "--root", str(exported)]
     proc = run_script("export_minari.py", *data, cwd=tmp_path)
@@ -56,6 +58,7 @@ def test_existing_dataset_is_refused_then_replaced(exported, tmp_path):
     assert os.path.getmtime(exported / "pasta" / "hopper" / "demo-v0" / "data" / "main_data.hdf5") > before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case, message", [
     ("unknown", "unknown domain"),
     ("shape", "do not match hopper"),

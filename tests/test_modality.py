@@ -153,6 +153,7 @@ def test_paper_configuration_is_under_7m_parameters_at_both_levels():
     assert modality.num_parameters() < 7_000_000 and modality.core.head is None  # no unused 1024-way head
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["pasta_mtm.py", "pasta_smart.py"])
 def test_tiny_run_checkpoint_rebuilds_a_modality_model(script, synthetic_data, tmp_path):
     proc = run_script(script, "--data-dir", str(synthetic_data), *TINY, "--epochs", "1", cwd=tmp_path)
@@ -175,6 +176,7 @@ def test_tiny_run_checkpoint_rebuilds_a_modality_model(script, synthetic_data, t
     assert refused.returncode != 0 and "--sensor-value mask needs a component-level checkpoint" in refused.stderr and "Traceback" not in refused.stderr
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_modality(synthetic_data, tmp_path):
     # four domains and 2 windows per process: every step lacks a domain, whose encoders then get no gradient
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", os.path.join(ROOT, "pasta_mtm.py"),

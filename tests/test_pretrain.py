@@ -202,6 +202,7 @@ def test_cgpt_loss_at_t_ignores_later_tokens():
 # ----------------------------------------------------------------------------------------- whole scripts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_tiny_run_writes_a_loadable_checkpoint(script, synthetic_data, tmp_path):
     proc = run_script(script, "--data-dir", str(synthetic_data), *TINY, "--epochs", "1", cwd=tmp_path)
@@ -220,6 +221,7 @@ def test_tiny_run_writes_a_loadable_checkpoint(script, synthetic_data, tmp_path)
         assert np.isfinite(records[-1][key]), key
 
 
+@pytest.mark.slow
 def test_kept_checkpoints_and_a_budget_in_steps(synthetic_data, tmp_path):
     proc = run_script("pasta_cgpt.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--steps", "25", "--save-interval", "10",
                       "--keep-checkpoints", cwd=tmp_path)
@@ -231,6 +233,7 @@ def test_kept_checkpoints_and_a_budget_in_steps(synthetic_data, tmp_path):
     assert all(torch.load(run_dir / f"checkpoint_{s}.pt", weights_only=False)["step"] == s for s in kept)
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
     proc = run_script("pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "2", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -246,6 +249,7 @@ def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
     assert not torch.equal(first["model"]["head.weight"], second["model"]["head.weight"])
 
 
+@pytest.mark.slow
 def test_an_empty_loss_term_is_skipped(synthetic_data, tmp_path):
     # two windows, one term each: the hindsight-control term has no target in any batch (it was NaN)
     proc = run_script("pasta_csmart.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--batch-size", "2",
@@ -255,6 +259,7 @@ def test_an_empty_loss_term_is_skipped(synthetic_data, tmp_path):
     assert all(np.isfinite(json.loads(line)["train/loss"]) for line in open(run_dir / "metrics.jsonl"))
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path):
     """Ctrl-C a run, resume it: it ends with the weights of the same run left alone (its batches continue, not restart)."""
     argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--eval-interval", "10", "--epochs", "60"]
@@ -283,6 +288,7 @@ def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path)
         torch.testing.assert_close(a["model"][name], b["model"][name], rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes(synthetic_data, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", os.path.join(ROOT, "pasta_cbert.py"),
            "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "1"]
@@ -310,6 +316,7 @@ def bad_data(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case, message", [
     ("unknown", "unknown domain"),
     ("missing", "not found; write it with"),

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from rliable import library as rly
 from rliable import metrics
 
@@ -81,6 +82,7 @@ def test_best_of_objectives_and_missing_table2(tmp_path):
     assert cells[2] == "—" and cells[3] != "—" and cells[4] == "—" and cells[5] == "—"  # only single-domain exists
 
 
+@pytest.mark.slow
 def test_report_script_writes_tables_and_figures(tmp_path):
     rng = np.random.default_rng(2)
     runs = tmp_path / "runs"
@@ -210,6 +212,7 @@ def test_pretraining_budget_curve_from_kept_checkpoints(tmp_path):
     assert "pretraining_budget.png" in report.figures([], zeroshot, str(tmp_path), 50, 0)
 
 
+@pytest.mark.slow
 def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
     rng = np.random.default_rng(6)
     runs = tmp_path / "runs"
@@ -243,6 +246,7 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
     runs = tmp_path / "runs"
     write_run(runs, "a", "bc", "hopper", scores=sensor_scores(np.random.default_rng(7)), exp_name="study-bc-c-bert-all-full")
@@ -267,6 +271,7 @@ def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
     assert (tmp_path / "out" / "bc_recipes.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_animation_tiles_labelled_videos_and_holds_an_ended_episode(tmp_path):
     import imageio
     from PIL import Image
@@ -294,6 +299,7 @@ def test_animation_tiles_labelled_videos_and_holds_an_ended_episode(tmp_path):
     assert bad.returncode != 0 and "LABEL=VIDEO pairs of existing files" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.slow
 def test_every_domain_fills_its_table1_cells_and_the_heatmap_and_aggregate_are_drawn(tmp_path):
     """Synthetic runs on all four domains: each domain's Table 1 cells hold its own runs, the MLP's tuning and control runs stay out of them,
     and the per-sensor heatmap and the aggregate over domains are written."""

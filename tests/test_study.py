@@ -5,6 +5,8 @@ import glob
 import json
 import os
 
+import pytest
+
 import study
 import study_submitit
 from conftest import run_script
@@ -29,6 +31,7 @@ def commands(args):
     return {st.name: st.command for st in study.plan(args)}
 
 
+@pytest.mark.slow
 def test_dry_run_lists_and_skips(tmp_path):
     runs = tmp_path / "runs"
     args = study.Args(runs_dir=str(runs), domains="hopper", objectives="all",
@@ -172,6 +175,7 @@ def outputs(root):
     return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report_smoke" / "*"))}  # the smoke scale's own report folder
 
 
+@pytest.mark.slow
 def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tmp_path):
     data = ["--data-dir", str(synthetic_data)]
     (tmp_path / "submitit").mkdir()
@@ -195,6 +199,7 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tm
     assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[-2000:]
 
 
+@pytest.mark.slow
 def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data, tmp_path):
     cmd = commands(study.Args(runs_dir="elsewhere/runs", data_dir=str(synthetic_data), scale="smoke", objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))
     fake_pretrain(tmp_path / "elsewhere" / "runs", cmd["pretrain c-gpt on all"], 4, 10)  # a partial pre-training whose checkpoint cannot be read
@@ -208,6 +213,7 @@ def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data
     assert "1 failed, 2 not started" in out
 
 
+@pytest.mark.slow
 def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(tmp_path):
     import pickle
     import signal
@@ -286,6 +292,7 @@ def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkey
     assert "\n" not in message
 
 
+@pytest.mark.slow
 def test_a_smoke_study_in_a_clone_with_the_demo_outputs_leaves_them_unchanged(synthetic_data, tmp_path):
     """A clone that holds the demo study: the other scales count none of its runs as done, and a smoke study writes only its own folders."""
     import hashlib

@@ -4,6 +4,8 @@ import json
 import os
 import shutil
 
+import pytest
+
 from conftest import ROOT, run_script
 
 TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2", "--epochs", "0.3",
@@ -12,6 +14,7 @@ BC = ["--domain", "hopper", "--num-steps", "6", "--batch-size", "8", "--seeds", 
       "--no-sensor-failure", "--no-dynamics-change", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
 
 
+@pytest.mark.slow
 def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data, tmp_path):
     source = open(os.path.join(ROOT, "pasta_cgpt.py")).read()
     assert source.count('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",') == 1
@@ -44,6 +47,7 @@ def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data,
     assert (tmp_path / "report" / "fig2b_zeroshot.png").exists()
 
 
+@pytest.mark.slow
 def test_the_study_plans_a_copied_script(tmp_path):
     copy = os.path.join(ROOT, "pasta_zz_test_variant.py")  # beside study.py, where a user puts a copy; removed after
     source = open(os.path.join(ROOT, "pasta_cgpt.py")).read()

@@ -129,6 +129,7 @@ def test_copy_model_matches_the_copy_reference(task):
     assert copy_err["mse"]["mean"] < 0.5 * mean_err["mse"]["mean"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["pasta_cbert.py", "pasta_cgpt.py", "pasta_smart.py"])
 def test_tiny_end_to_end(script, synthetic_data, tmp_path):
     proc = run_script(script, "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.5", cwd=tmp_path)
@@ -148,6 +149,7 @@ def test_tiny_end_to_end(script, synthetic_data, tmp_path):
         assert r["num_samples"] == 20
 
 
+@pytest.mark.slow
 def test_bad_input(synthetic_data, tmp_path):
     proc = run_script("zeroshot_eval.py", "--checkpoint", str(tmp_path / "nope.pt"), cwd=tmp_path)
     assert proc.returncode != 0 and "not found" in proc.stderr and "Traceback" not in proc.stderr
