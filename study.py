@@ -68,8 +68,12 @@ class Resources:
 class Args:
     scale: str = "demo"
     """demo (CPU-sized budgets), paper (the paper's budgets) or smoke (seconds per step: a test of the pipeline)"""
-    domains: str = "hopper"
-    """domains of the downstream tasks and single-domain pre-training (paper: all four)"""
+    domains: str = "all"
+    """domains of the downstream tasks and single-domain pre-training, comma-separated, or all (the paper's four)"""
+    detail_domains: str = "hopper"
+    """domains that get every downstream policy (C-BERT's three fine-tuning modes, every objective, no pre-training: Figures 2a, 3a, 3b)
+    and the pre-training budget curve's fine-tuning; the other domains get Table 1's: C-BERT and MTM fully fine-tuned, the raw MLP and
+    its TD3-BC, and the budget and sensor checks of those"""
     data_dir: str = "data/demo"
     """datasets for every step"""
     runs_dir: str | None = None
@@ -367,13 +371,13 @@ def bc_held_out(runs_dir: str, checkpoint: str, domain: str):
 
 def curve_flat(args: Args, e1, e2):
     """Is the pre-training budget flat from e1 to 2 x e1 = e2 epochs: validation CE down less than 2% and BC's held-out error (seed 1, the
-    first downstream domain) down less than 3%? None while either point is missing."""
+    first detail domain) down less than 3%? None while either point is missing."""
     points = []
     for epochs in (e1, e2):
         run, _ = match_run(args.runs_dir, "", pretrain_command(args, "c-bert", "all", epochs))
         if run is None or pretrain_state(run) != "done":
             return None
-        points.append((final_val_loss(run), bc_held_out(args.runs_dir, os.path.join(run, "checkpoint.pt"), args.domains.split(",")[0])))
+        points.append((final_val_loss(run), bc_held_out(args.runs_dir, os.path.join(run, "checkpoint.pt"), args.detail_domains.split(",")[0])))
     (ce1, bc1), (ce2, bc2) = points
     if None in (ce1, bc1, ce2, bc2):
         return None
@@ -394,7 +398,8 @@ def plan(args: Args):
     args = with_folders(args)
     b = BUDGETS[args.scale]
     runs_dir, epochs_study = args.runs_dir, study_epochs(b)
-    domains = [d for d in args.domains.split(",") if d]
+    domains = list(DOMAINS) if args.domains == "all" else [d for d in args.domains.split(",") if d]
+    detail = set(args.detail_domains.split(","))
     objectives = list(PRETRAIN) if args.objectives == "all" else [o for o in args.objectives.split(",") if o]
     tasks = set(args.tasks.split(","))
     steps, checkpoints = [], {}  # checkpoints: (objective, domains, epochs) -> the checkpoint's path
@@ -455,6 +460,8 @@ def plan(args: Args):
                  ("downstream_bc.py", None, None, "full", "mlp")]  # Table 2 (with --tasks single-domain), Figure 3b
         jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []  # the representation control
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
+        if d not in detail:  # Table 1's policies only
+            jobs = [j for j in jobs if j[4] == "mlp" or (j[1] in ("c-bert", "mtm") and j[2] == "all" and j[3] == "full" and j[4] == "none")]
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
             budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
@@ -472,12 +479,12 @@ def plan(args: Args):
         if "bc" in tasks and b["downstream"].get("bc mlp equal budget"):  # the MLP at the transformers' samples: how much of its lead is its budget
             downstream(f"downstream_bc {d}: mlp at the transformers' budget", "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp",
                        b["downstream"]["bc mlp equal budget"] + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
-        for epochs in curve:  # the budget curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
+        for epochs in curve if d == args.detail_domains.split(",")[0] else ():  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
             downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
                        "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"])
         key = ("c-bert", "all", epochs_study)
         if key in checkpoints and "bc-budget" in tasks:  # twice the BC steps, one seed: is the budget flat?
-            for baseline in ("none", "scratch"):
+            for baseline in ("none", "scratch") if d in detail else ("none",):
                 exp = f"study-bc-budget-{'c-bert-' + tag(epochs_study) + '-full' if baseline == 'none' else baseline}"
                 downstream(f"downstream_bc {d} budget: {'c-bert (all, full)' if baseline == 'none' else baseline}", "downstream_bc.py", d, exp, "full", baseline,
                            b["bc-budget"], key, ["pretrain c-bert on all"])
