@@ -13,8 +13,11 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (--capture-video): MuJoCo reads it when first imported
 # JAX's persistent compilation cache, one per test session: every script the tests start compiles the same Brax steps, and a
 # subprocess that finds them compiled skips the 10-40 s of XLA (the same executables, so the same numbers). Set before jax is imported.
+# The controller sets it before it starts the xdist workers, which inherit it: one cache for every worker and test. Every downstream
+# test evaluates in the same batch (16 settings x 2 envs, 20 steps: FAST below), so the session compiles that program once.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE = tempfile.mkdtemp(prefix="pasta-tests-jax-cache-")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import common
 
@@ -65,3 +68,49 @@ def run_script(script, *argv, cwd, env=None, timeout=600):
     full_env = dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {}))
     full_env = {k: v for k, v in full_env.items() if v is not None}  # env={"NAME": None}: the script runs without NAME
     return subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env)
+
+
+# ------------------------------------------------------------------------------------ downstream runs
+
+TINY_PRETRAIN = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
+        "--wandb-mode", "disabled"]
+# the downstream tests' budget: every one of them evaluates the 16 settings x 2 envs for 20 steps, one compiled Brax program
+FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50", "--val-interval", "3",
+        "--save-model", "--wandb-mode", "disabled"]
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(synthetic_data, tmp_path_factory):
+    """A tiny C-BERT pre-trained on hopper and ant (synthetic data), once per worker, for the downstream tests."""
+    out = tmp_path_factory.mktemp("pre")
+    proc = run_script("pasta_cbert.py", "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY_PRETRAIN, "--epochs", "0.3", cwd=out)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (out / "runs").iterdir()
+    return run_dir / "checkpoint.pt"
+
+
+def run_downstream(script, tmp_path, synthetic_data, *argv):
+    proc = run_script(script, "--domain", "hopper", "--data-dir", str(synthetic_data), *FAST, *argv, cwd=tmp_path,
+                      env={"MUJOCO_GL": None})  # --capture-video renders through the script's own default (EGL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = [d for d in (tmp_path / "runs").iterdir() if "downstream" in d.name]
+    return run_dir, json.load(open(run_dir / "scores.json"))
+
+
+def check_scores(out, seeds=(1, 2)):
+    assert {(s["task"], s["seed"]) for s in out["scores"]} == {(t, s) for t in ("standard", "sensor_failure", "dynamics_change") for s in seeds}
+    assert len(out["scores"]) == 16 * len(seeds) and all(np.isfinite(s["score"]) for s in out["scores"])
+    # the held-out (open-loop) action error beside each closed-loop score, and its curve
+    assert all(np.isfinite(s["held_out_mse"]) and s["held_out_mse"] == out["held_out_curves"][str(s["seed"])][-1][2] for s in out["scores"])
+    steps = out["args"]["num_steps"]
+    assert all([c[0] for c in curve] == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
+               for curve in out["held_out_curves"].values())
+    assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
+
+
+def run_downstream_dir(script, folder, argv):
+    folder.mkdir()
+    proc = run_script(script, *argv, cwd=folder)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run_dir,) = (folder / "runs").iterdir()
+    return json.load(open(run_dir / "scores.json")), run_dir

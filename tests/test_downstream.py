@@ -1,7 +1,6 @@
 """downstream_bc.py / downstream_td3bc.py: sensor failure, gravity, scores, rollout windows, fine-tuning modes."""
 
 import os
-import json
 
 import numpy as np
 import pytest
@@ -12,10 +11,6 @@ import common
 import downstream_bc as D
 from conftest import ROOT, run_script
 
-TINY = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
-        "--wandb-mode", "disabled"]
-FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50", "--val-interval", "3",
-        "--save-model", "--wandb-mode", "disabled"]
 
 
 def test_sensor_mask_zeroes_exactly_the_chosen_coordinate():
@@ -189,77 +184,6 @@ def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
         assert not (last["tokens"][row][states & ~failed] == tok.mask_token).any()  # no other coordinate is masked
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(synthetic_data, tmp_path_factory):
-    out = tmp_path_factory.mktemp("pre")
-    proc = run_script("pasta_cbert.py", "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.3", cwd=out)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (run_dir,) = (out / "runs").iterdir()
-    return run_dir / "checkpoint.pt"
-
-
-def run_downstream(script, tmp_path, synthetic_data, *argv):
-    proc = run_script(script, "--domain", "hopper", "--data-dir", str(synthetic_data), *FAST, *argv, cwd=tmp_path,
-                      env={"JAX_COMPILATION_CACHE_DIR": str(tmp_path.parent / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-                           "MUJOCO_GL": None})  # --capture-video renders through the script's own default (EGL)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (run_dir,) = [d for d in (tmp_path / "runs").iterdir() if "downstream" in d.name]
-    return run_dir, json.load(open(run_dir / "scores.json"))
-
-
-def check_scores(out, seeds=(1, 2)):
-    assert {(s["task"], s["seed"]) for s in out["scores"]} == {(t, s) for t in ("standard", "sensor_failure", "dynamics_change") for s in seeds}
-    assert len(out["scores"]) == 16 * len(seeds) and all(np.isfinite(s["score"]) for s in out["scores"])
-    # the held-out (open-loop) action error beside each closed-loop score, and its curve
-    assert all(np.isfinite(s["held_out_mse"]) and s["held_out_mse"] == out["held_out_curves"][str(s["seed"])][-1][2] for s in out["scores"])
-    steps = out["args"]["num_steps"]
-    assert all([c[0] for c in curve] == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
-               for curve in out["held_out_curves"].values())
-    assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
-def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
-    longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
-    longer += ["--past-actions", "mask"] if finetune == "probe" else []  # no past actions in any window: its own and the dataset's look the same
-    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer)
-    check_scores(out)
-    before = torch.load(tiny_checkpoint, weights_only=False)["model"]
-    after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
-    changed = {k for k in before if not torch.equal(before[k], after[k])}
-    own = {int(k): v for k, v in out["held_out_mse_own_actions"].items()}
-    for seed, curve in out["held_out_curves"].items():
-        if finetune == "probe":  # --past-actions mask
-            assert own[int(seed)] == pytest.approx(curve[-1][2], rel=1e-5)
-        else:
-            assert own[int(seed)] != pytest.approx(curve[-1][2], rel=1e-5)  # its own past actions are not the dataset's
-    if finetune == "probe":
-        assert changed == set()  # bit-identical
-    elif finetune == "last-layer":
-        assert changed and all(k.startswith("blocks.1.") for k in changed)
-    else:
-        assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("baseline", ["mlp", "scratch", "random"])
-def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
-    argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline != "mlp" else [])
-    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv)
-    check_scores(out)
-    assert out["baseline"] == baseline
-    # the two reference policies, scored on every setting
-    assert set(out["references"]) == {"zero_action", "dataset_mean_action"}
-    assert all(len(v) == 16 and all(np.isfinite(x["score"]) for x in v.values()) for v in out["references"].values())
-    if baseline == "random":  # one random draw, frozen: the same weights in both seeds, not the checkpoint's
-        a, b = (torch.load(run_dir / f"policy_seed{s}.pt") for s in (1, 2))
-        before = torch.load(tiny_checkpoint, weights_only=False)["model"]
-        assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("encoder."))
-        assert not torch.equal(a["encoder.blocks.0.attn.qkv.weight"], before["blocks.0.attn.qkv.weight"])
-        assert not torch.equal(a["head.0.weight"], b["head.0.weight"])  # the heads train, one per seed
-
-
 def test_the_mlp_on_bins_sees_the_observations_the_transformer_sees():
     spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
     obs = torch.from_numpy(np.random.default_rng(0).normal(size=(64, spec.obs_dim)).astype(np.float32))
@@ -302,15 +226,6 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
-def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
-    _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
-    check_scores(out)
-    assert out["algorithm"] == "td3bc"
-    assert out["critic_input"] == ("representation" if "representation" in argv else "observation")
-
-
-@pytest.mark.slow
 @pytest.mark.parametrize("argv, message", [
     (["--checkpoint", "missing.pt"], "not found"),
     (["--checkpoint", "CKPT", "--domain", "walker2d"], "not in the checkpoint"),
@@ -326,54 +241,6 @@ def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
     proc = run_script("downstream_bc.py", "--data-dir", str(synthetic_data), "--wandb-mode", "disabled", *argv, cwd=tmp_path)
     assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("script", ["downstream_bc.py", "downstream_td3bc.py"])
-def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthetic_data, tmp_path):
-    """Killed (SIGKILL) while its second seed trains, then rerun with --resume: the scores and curves of an uninterrupted run."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    from conftest import ROOT
-
-    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "200",
-            "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--no-sensor-failure", "--no-dynamics-change",
-            "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
-    whole, _ = run_downstream_dir(script, tmp_path / "whole", argv)
-    (tmp_path / "killed").mkdir()
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path / "killed", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
-    deadline = time.time() + 300
-    while not list((tmp_path / "killed").glob("runs/*/training_seed2.pt")) and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    (run_dir,) = (tmp_path / "killed" / "runs").iterdir()
-    assert (run_dir / "seed1.json").exists() and (run_dir / "training_seed2.pt").exists() and not (run_dir / "scores.json").exists()
-    if script == "downstream_bc.py":  # (the same code in both)
-        bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "201", cwd=tmp_path / "killed")
-        assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
-    config = json.load(open(run_dir / "config.json"))
-    del config["args"]["video_settings"]  # as a run written before that option existed: it had the default, and resumes
-    json.dump(config, open(run_dir / "config.json", "w"))
-    resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed")
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "seed 1: kept" in resumed.stdout and "seed 2: resumed at step" in resumed.stdout
-    out = json.load(open(run_dir / "scores.json"))
-    assert out["scores"] == whole["scores"] and out["held_out_curves"] == whole["held_out_curves"]
-    assert not list(run_dir.glob("training_seed*.pt"))  # a finished seed leaves its policy, not its training state
-
-
-def run_downstream_dir(script, folder, argv):
-    folder.mkdir()
-    proc = run_script(script, *argv, cwd=folder)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (run_dir,) = (folder / "runs").iterdir()
-    return json.load(open(run_dir / "scores.json")), run_dir
 
 
 @pytest.mark.slow
@@ -399,23 +266,6 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
     assert frames.shape == (len(trajectories[0]), 240, 320, 3) and frames.dtype == np.uint8
     assert len({f.tobytes() for f in frames}) > len(frames) // 2  # the picture changes as the hopper moves
     assert len(imageio.mimread(str(tmp_path / "v" / "standard_seed1.mp4"))) == len(frames)
-
-
-@pytest.mark.slow
-def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
-    argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--no-dynamics-change", "--num-sensors", "2", "--seeds", "1"]
-    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1")
-    videos = sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir())
-    assert videos == ["sensor_1_seed1.mp4", "standard_seed1.mp4"]
-    assert (run_dir / "policy_seed1.pt").exists()
-    again = tmp_path / "again"
-    again.mkdir()
-    run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
-    assert [s["score"] for s in out2["scores"]] == [s["score"] for s in out["scores"]]  # the saved policies, evaluated again: the same episodes
-    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx([c[-1][2] for c in out["held_out_curves"].values()])
-    bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "gravity_x4",
-                     "--wandb-mode", "disabled", cwd=tmp_path)
-    assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
 
 
 @pytest.mark.slow

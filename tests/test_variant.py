@@ -10,8 +10,8 @@ from conftest import ROOT, run_script
 
 TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2", "--epochs", "0.3",
         "--wandb-mode", "disabled"]
-BC = ["--domain", "hopper", "--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--val-interval", "3",
-      "--no-sensor-failure", "--no-dynamics-change", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
+BC = ["--domain", "hopper", "--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "2", "--episode-length", "20", "--val-interval", "3",
+      "--bootstrap-reps", "50", "--wandb-mode", "disabled"]  # the evaluation batch of every downstream test (conftest.FAST): compiled once a session
 
 
 @pytest.mark.slow
@@ -23,7 +23,7 @@ def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data,
     for name, script in (("c-gpt", os.path.join(ROOT, "pasta_cgpt.py")), ("my-gpt", str(tmp_path / "pasta_mygpt.py"))):
         folder = tmp_path / name
         folder.mkdir()
-        env = {"PYTHONPATH": ROOT, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+        env = {"PYTHONPATH": ROOT}
         proc = run_script(script, "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--exp-name", "pre", cwd=folder, env=env)
         assert proc.returncode == 0, proc.stderr[-3000:]
         (ckpt,) = folder.glob("runs/*__pre__*/checkpoint.pt")

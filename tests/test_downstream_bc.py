@@ -1,0 +1,66 @@
+"""downstream_bc.py end to end: the fine-tuning modes, the baselines, video, --save-model and --load-model."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import check_scores, run_downstream, run_script
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
+def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
+    longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
+    longer += ["--past-actions", "mask"] if finetune == "probe" else []  # no past actions in any window: its own and the dataset's look the same
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer)
+    check_scores(out)
+    before = torch.load(tiny_checkpoint, weights_only=False)["model"]
+    after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    own = {int(k): v for k, v in out["held_out_mse_own_actions"].items()}
+    for seed, curve in out["held_out_curves"].items():
+        if finetune == "probe":  # --past-actions mask
+            assert own[int(seed)] == pytest.approx(curve[-1][2], rel=1e-5)
+        else:
+            assert own[int(seed)] != pytest.approx(curve[-1][2], rel=1e-5)  # its own past actions are not the dataset's
+    if finetune == "probe":
+        assert changed == set()  # bit-identical
+    elif finetune == "last-layer":
+        assert changed and all(k.startswith("blocks.1.") for k in changed)
+    else:
+        assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("baseline", ["mlp", "scratch", "random"])
+def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
+    argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline != "mlp" else [])
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv)
+    check_scores(out)
+    assert out["baseline"] == baseline
+    # the two reference policies, scored on every setting
+    assert set(out["references"]) == {"zero_action", "dataset_mean_action"}
+    assert all(len(v) == 16 and all(np.isfinite(x["score"]) for x in v.values()) for v in out["references"].values())
+    if baseline == "random":  # one random draw, frozen: the same weights in both seeds, not the checkpoint's
+        a, b = (torch.load(run_dir / f"policy_seed{s}.pt") for s in (1, 2))
+        before = torch.load(tiny_checkpoint, weights_only=False)["model"]
+        assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("encoder."))
+        assert not torch.equal(a["encoder.blocks.0.attn.qkv.weight"], before["blocks.0.attn.qkv.weight"])
+        assert not torch.equal(a["head.0.weight"], b["head.0.weight"])  # the heads train, one per seed
+
+
+@pytest.mark.slow
+def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
+    argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--seeds", "1"]  # every setting: the session's one compiled evaluation
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1")
+    videos = sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir())
+    assert videos == ["sensor_1_seed1.mp4", "standard_seed1.mp4"]
+    assert (run_dir / "policy_seed1.pt").exists()
+    again = tmp_path / "again"
+    again.mkdir()
+    run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
+    assert [s["score"] for s in out2["scores"]] == [s["score"] for s in out["scores"]]  # the saved policies, evaluated again: the same episodes
+    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx([c[-1][2] for c in out["held_out_curves"].values()])
+    bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "gravity_x4",
+                     "--wandb-mode", "disabled", cwd=tmp_path)
+    assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
