@@ -18,6 +18,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (--capture-video
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE = tempfile.mkdtemp(prefix="pasta-tests-jax-cache-")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# The tests' programs run a few steps each, so XLA's backend optimisation costs more in compiling than it saves in running (collect_sac's
+# tiny run: 101 s of CPU at level 0 against 179 s at the default, cold cache); the same level for every test, so runs still compare exactly.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import common
 

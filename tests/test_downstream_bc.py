@@ -61,6 +61,6 @@ def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data
     run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
     assert [s["score"] for s in out2["scores"]] == [s["score"] for s in out["scores"]]  # the saved policies, evaluated again: the same episodes
     assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx([c[-1][2] for c in out["held_out_curves"].values()])
-    bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "gravity_x4",
+    bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "sensor_11",
                      "--wandb-mode", "disabled", cwd=tmp_path)
     assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
