@@ -733,6 +733,7 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         twin.set_ylabel("BC score (seed 1)"), twin.legend(fontsize=6, loc="upper right")
         for ax in axes:
             ax.set_xscale("log", base=2), ax.set_xlabel("pre-training epochs"), ax.set_xticks(epochs, [f"{e:g}" for e in epochs])
+            ax.set_xlim(min(epochs) / 1.25, max(epochs) * 1.25)  # set, not autoscaled: a panel whose points are all missing has no data to scale
         fig.suptitle("Pre-training budget curve: C-BERT, all four domains"), fig.tight_layout()
         fig.savefig(os.path.join(out, "pretraining_curve.png"), dpi=100), plt.close(fig)
         written.append("pretraining_curve.png")

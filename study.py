@@ -194,9 +194,10 @@ def matched_epochs(data_dir: str, domain: str, epochs: float) -> float:
     return round(epochs * sum(tokens(d) for d in DOMAINS) / tokens(domain), 2)
 
 
-def find_run(runs_dir: str, exp_name: str):
-    """The latest run folder named for `exp_name` (its name says nothing of how it was made: see `match_run`)."""
-    found = sorted(glob.glob(os.path.join(runs_dir, f"*__{exp_name}__*")), key=lambda p: (p.rsplit("__", 1)[-1], p))
+def find_run(runs_dir: str, exp_name: str, prefix: str = "*"):
+    """The latest run folder named for `exp_name` (its name says nothing of how it was made: see `match_run`); `prefix`: the name's first
+    part (a downstream run's domain)."""
+    found = sorted(glob.glob(os.path.join(runs_dir, f"{prefix}__{exp_name}__*")), key=lambda p: (p.rsplit("__", 1)[-1], p))
     return found[-1] if found else None
 
 
@@ -290,7 +291,7 @@ def match_run(runs_dir: str, exp_name: str, cmd: list, ignore=()):
     for run in reversed(runs):
         if first_difference(run, cmd, ignore) is None:
             return run, ""
-    named = find_run(runs_dir, exp_name)
+    named = find_run(runs_dir, exp_name, cmd[cmd.index("--domain") + 1] if "--domain" in cmd else "*")  # another domain's run is not stale
     return None, (f"stale: {os.path.basename(named)} was made differently ({first_difference(named, cmd, ignore)}); a new run is planned" if named else "")
 
 
@@ -371,7 +372,7 @@ def bc_held_out(runs_dir: str, checkpoint: str, domain: str):
 
 def curve_flat(args: Args, e1, e2):
     """Is the pre-training budget flat from e1 to 2 x e1 = e2 epochs: validation CE down less than 2% and BC's held-out error (seed 1, the
-    first detail domain) down less than 3%? None while either point is missing."""
+    first detail domain) down less than 3%? False as soon as CE alone says no; None while a point it needs is missing."""
     points = []
     for epochs in (e1, e2):
         run, _ = match_run(args.runs_dir, "", pretrain_command(args, "c-bert", "all", epochs))
@@ -379,9 +380,11 @@ def curve_flat(args: Args, e1, e2):
             return None
         points.append((final_val_loss(run), bc_held_out(args.runs_dir, os.path.join(run, "checkpoint.pt"), args.detail_domains.split(",")[0])))
     (ce1, bc1), (ce2, bc2) = points
+    if None not in (ce1, ce2) and ce2 <= ce1 * 0.98:
+        return False
     if None in (ce1, bc1, ce2, bc2):
         return None
-    return ce2 > ce1 * 0.98 and bc2 > bc1 * 0.97
+    return bc2 > bc1 * 0.97
 
 
 def with_folders(args: Args) -> Args:

@@ -326,3 +326,23 @@ def test_the_launcher_does_not_import_the_study():
     tree = ast.parse(open(study_submitit.__file__).read())
     imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names} | {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert "study" not in imported  # study.py hands the launcher what it needs: the import runs one way
+
+
+def test_the_curve_goes_on_to_32_epochs_as_soon_as_ce_says_16_is_not_flat(tmp_path):
+    """Validation CE down 2% or more from 8 to 16 epochs: not flat, and 32 is planned before any BC run of the curve exists."""
+    runs = tmp_path / "runs"
+    args = study.Args(runs_dir=str(runs), domains="hopper", tasks="pretrain-budget")
+    cmds = commands(args)
+
+    def pretrain(epochs, val, stamp):
+        cmd = cmds[f"pretrain c-bert budget {epochs} epochs"]
+        metrics = json.dumps({"step": 100, "val/loss": val}) + "\n"
+        fake_run(runs, f"all__study-c-bert-multi-e{epochs}__1__{stamp}", cmd, config={"total_steps": 100}, **{"checkpoint.pt": b"x", "metrics.jsonl": metrics})
+
+    pretrain(8, 3.50, 1)
+    pretrain(16, 3.45, 2)  # -1.4%: CE alone cannot rule it flat; BC is not there, so the answer waits
+    assert study.curve_flat(args, 8, 16) is None and "pretrain c-bert budget 32 epochs" not in commands(args)
+    for run in runs.glob("all__study-c-bert-multi-e16__*"):
+        (run / "metrics.jsonl").write_text(json.dumps({"step": 100, "val/loss": 3.40}) + "\n")  # -2.9%
+    assert study.curve_flat(args, 8, 16) is False
+    assert commands(args)["pretrain c-bert budget 32 epochs"][-2:] == ["--epochs", "32"]
