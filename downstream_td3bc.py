@@ -227,7 +227,9 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
         return sys.tree_replace({"opt.gravity": g}).replace(gravity=g), axes
 
     env = EpisodeWrapper(DomainRandomizationVmapWrapper(base, with_gravity), episode_length, 1)  # Brax's order: the time limit runs
-    return jax.jit(env.reset), jax.jit(env.step)
+    # step returns a few fields weakly typed where reset's are not, so the second step would trace and compile the step again
+    strong = lambda state: jax.tree.map(lambda x: x.astype(x.dtype), state)  # noqa: E731 - the same values, typed as reset types them
+    return jax.jit(env.reset), jax.jit(lambda state, action: strong(env.step(state, action)))
 
 
 @torch.no_grad()

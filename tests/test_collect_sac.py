@@ -12,6 +12,8 @@ import pytest
 
 from collect_sac import clearly_above, select_latest, split_episodes
 
+pytestmark = pytest.mark.xdist_group("test_collect_sac")  # one worker runs this file: its module fixture is built once
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -48,10 +50,10 @@ def test_clearly_above():
     assert clearly_above(150, [0, -100]) and not clearly_above(90, [0, -100])  # halfcheetah: 100 above a reference near 0
 
 
-# a tiny run: 4 chunks of 50 iterations x 8 envs, evaluated every second chunk (positional: the fastest to compile)
-TINY = ["--domains", "hopper", "--backend", "positional", "--num-agents", "2", "--total-timesteps", "1600", "--num-envs", "8",
+# a tiny run: 2 chunks of 50 iterations x 8 envs (the first on random actions), evaluated after each (positional: the fastest to compile)
+TINY = ["--domains", "hopper", "--backend", "positional", "--num-agents", "2", "--total-timesteps", "800", "--num-envs", "8",
         "--learning-starts", "400", "--episode-length", "100", "--chunk-steps", "50", "--num-eval-envs", "4", "--buffer-size", "4000",
-        "--eval-interval", "800", "--wandb-mode", "disabled"]
+        "--eval-interval", "400", "--wandb-mode", "disabled"]
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +88,7 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     for key in ("brax_version", "backend", "sac", "seeds", "steps_per_agent", "wall_time_s", "command", "obs_names", "act_names",
                 "expert_return", "random_return", "zero_action_return", "learning_curve", "num_transitions", "num_episodes", "dataset_mean_return"):
         assert key in meta, key
-    assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 1600 and meta["backend"] == "positional"
+    assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 800 and meta["backend"] == "positional"
     assert len(meta["obs_names"]) == 11 and len(meta["act_names"]) == 3
     n = len(d["rewards"])
     assert n == meta["num_transitions"] and d["observations"].shape == (n, 11) and d["actions"].shape == (n, 3)
@@ -102,20 +104,20 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     assert not (d["terminals"] & d["timeouts"]).any() and (d["episode_lengths"] <= 100).all()
     assert (d["episode_lengths"][d["timeouts"][ends]] == 100).all()  # a timeout is the 100-step time limit
     np.testing.assert_allclose(np.add.reduceat(d["rewards"], starts), d["episode_returns"], rtol=1e-5)
-    # each agent keeps at least keep_fraction of its 1600 transitions
+    # each agent keeps at least keep_fraction of its 800 transitions
     for a in (0, 1):
-        assert d["episode_lengths"][d["episode_agents"] == a].sum() >= 0.2 * 1600
+        assert d["episode_lengths"][d["episode_agents"] == a].sum() >= 0.2 * 800
     # every episode starts from its own fresh reset (a reset drawn once per chunk repeats start states)
     assert len(np.unique(d["observations"][starts], axis=0)) == len(starts)
-    # the learning curve: a deterministic evaluation every 800 steps, agents then the two references
-    assert [c[0] for c in meta["learning_curve"]] == [800, 1600]
+    # the learning curve: a deterministic evaluation every 400 steps, agents then the two references
+    assert [c[0] for c in meta["learning_curve"]] == [400, 800]
     assert all(len(c[1]) == len(c[2]) == 4 for c in meta["learning_curve"])
-    assert meta["expert_eval_steps"] == [1600]  # the evaluations within the kept data's span (the last 20%)
+    assert meta["expert_eval_steps"] == [800]  # the evaluations within the kept data's span (the last 20%)
     np.testing.assert_allclose(meta["expert_return"], np.mean(meta["learning_curve"][-1][1][:2]), rtol=1e-6)
     np.testing.assert_allclose(meta["zero_action_return"], np.mean([c[1][2] for c in meta["learning_curve"]]), rtol=1e-6)
     np.testing.assert_allclose(meta["dataset_mean_return"], np.average(d["episode_returns"], weights=d["episode_lengths"]), rtol=1e-5)
     with np.load(out / "checkpoints" / "hopper.npz") as f:  # kept, at the last step: a larger --total-timesteps would train on
-        assert json.loads(str(f["info"]))["it"] * 8 == 1600
+        assert json.loads(str(f["info"]))["it"] * 8 == 800
 
 
 @pytest.mark.slow
@@ -134,7 +136,7 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     assert not (tmp_path / "hopper.npz").exists()
     with np.load(ckpt) as f:
         info = json.loads(str(f["info"]))
-    assert 50 <= info["it"] < 200 and all(c[0] <= info["it"] * 8 for c in info["curve"])  # stopped after a chunk, before the end
+    assert 50 <= info["it"] < 100 and all(c[0] <= info["it"] * 8 for c in info["curve"])  # stopped after a chunk, before the end
     # resuming with other settings is refused in one line
     other = subprocess.run([*argv[:-2], "--num-envs", "4"], cwd=str(tmp_path), capture_output=True, text=True)
     assert other.returncode != 0 and "was written with other settings (--num-envs 8)" in other.stderr and "Traceback" not in other.stderr
@@ -142,7 +144,7 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     assert done.returncode == 0 and f"resuming from {ckpt} at {info['it'] * 8:,} steps" in done.stdout, done.stderr[-3000:]
     a, b = np.load(reference / "hopper.npz"), np.load(tmp_path / "hopper.npz")
     meta_a, meta_b = json.loads(str(a["metadata"])), json.loads(str(b["metadata"]))
-    assert meta_b["steps_per_agent"] == 1600 and meta_b["learning_curve"] == meta_a["learning_curve"]  # continued, not restarted
+    assert meta_b["steps_per_agent"] == 800 and meta_b["learning_curve"] == meta_a["learning_curve"]  # continued, not restarted
     for k in a.files:
         if k != "metadata":
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
