@@ -12,8 +12,6 @@ import pytest
 
 from collect_sac import clearly_above, select_latest, split_episodes
 
-pytestmark = pytest.mark.xdist_group("test_collect_sac")  # one worker runs this file: its module fixture is built once
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

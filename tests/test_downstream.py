@@ -11,8 +11,6 @@ import common
 import downstream_bc as D
 from conftest import ROOT, run_script
 
-pytestmark = pytest.mark.xdist_group("test_downstream")  # one worker runs this file: its module fixture is built once
-
 
 def test_sensor_mask_zeroes_exactly_the_chosen_coordinate():
     keep = D.sensor_mask(np.array([-1, 0, 3, 10]), 11)

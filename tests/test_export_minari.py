@@ -8,8 +8,6 @@ import pytest
 
 from conftest import ROOT, run_script, write_synthetic_dataset
 
-pytestmark = pytest.mark.xdist_group("test_export_minari")  # one worker runs this file: its module fixture is built once
-
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
