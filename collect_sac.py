@@ -258,6 +258,18 @@ if __name__ == "__main__":
         cap = max(1, args.buffer_size // E)  # buffer rows; each row holds one step of every env
         updates = int(round(args.updates_per_step * E))
         start_iter = -(-args.learning_starts // E)
+        settings = {k: getattr(args, k) for k in RESUME_KEYS} | {"backend": backend}
+        ckpt_path = os.path.join(args.output_dir, "checkpoints", f"{domain}.npz")
+        resume = os.path.exists(ckpt_path) and args.resume
+        if resume:  # checked before anything is built or compiled
+            with np.load(ckpt_path) as f:
+                info = json.loads(str(f["info"]))
+            changed = [k for k in settings if info["settings"].get(k) != settings[k]]
+            if changed:
+                was = ", ".join(f"--{k.replace('_', '-')} {info['settings'].get(k)}" for k in changed)
+                raise SystemExit(f"error: {ckpt_path} was written with other settings ({was}); pass them again, or --no-resume to start afresh")
+            if info["it"] > iterations:
+                raise SystemExit(f"error: {ckpt_path} is at {info['it'] * E} steps per agent, past --total-timesteps {args.total_timesteps}")
         env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=A * E, backend=backend)
         actor, critic = Actor(L, args.hidden_size), TwinCritic(args.hidden_size)
         adam = optax.adam(args.learning_rate)
@@ -369,18 +381,8 @@ if __name__ == "__main__":
         env_state = env.reset(kenv)
         ep_return, ep_length = jnp.zeros(A * E), jnp.zeros(A * E)  # returns and lengths of the episodes under way
         curve, start_it, time_before = [], 0, 0.0  # curve: [env steps, per-agent, zero-action and random mean returns, same for lengths]
-        settings = {k: getattr(args, k) for k in RESUME_KEYS} | {"backend": backend}
-        ckpt_path = os.path.join(args.output_dir, "checkpoints", f"{domain}.npz")
-        if os.path.exists(ckpt_path) and args.resume:
+        if resume:
             with np.load(ckpt_path) as f:
-                info = json.loads(str(f["info"]))
-                changed = [k for k in settings if info["settings"].get(k) != settings[k]]
-                if changed:
-                    was = ", ".join(f"--{k.replace('_', '-')} {info['settings'].get(k)}" for k in changed)
-                    raise SystemExit(f"error: {ckpt_path} was written with other settings ({was}); "
-                                     "pass them again, or --no-resume to start afresh")
-                if info["it"] > iterations:
-                    raise SystemExit(f"error: {ckpt_path} is at {info['it'] * E} steps per agent, past --total-timesteps {args.total_timesteps}")
                 state = (learner, env_state, ep_return, ep_length, key)
                 leaves = [jnp.asarray(f[f"leaf_{i}"]) for i in range(len(jax.tree.leaves(state)))]
                 learner, env_state, ep_return, ep_length, key = jax.tree.unflatten(jax.tree.structure(state), leaves)
