@@ -262,7 +262,7 @@ def mlp_tuning_table(tuning_rows, reps, seed):
     for domain in DOMAINS:
         found = {}
         for layers in sorted({r["mlp_layers"] for r in select(tuning_rows, domain=domain)}):
-            group = select(tuning_rows, domain=domain, mlp_layers=layers, task="standard")
+            group = select(tuning_rows, domain=domain, mlp_layers=layers, task="standard", method="mlp")  # not the run's references
             if (m := score_matrix(group)) is not None:
                 found[layers] = (estimate(m, "mean", reps, seed), m.shape[0], np.mean([r["held_out_mse"] for r in group if r["held_out_mse"] is not None]))
         for layers, (est, n, mse) in found.items():
@@ -282,7 +282,7 @@ def control_table(rows, control_rows, reps, seed):
     for domain in DOMAINS:
         if not select(control_rows, domain=domain):
             continue
-        for label, group in (("raw MLP", select(rows, domain=domain, method="mlp", algorithm="bc")), ("raw MLP", select(control_rows, domain=domain, algorithm="bc")),
+        for label, group in (("raw MLP", select(rows, domain=domain, method="mlp", algorithm="bc")), ("raw MLP", select(control_rows, domain=domain, algorithm="bc", method="mlp")),
                              ("c-bert full", select(rows, domain=domain, method="pretrained", objective="c-bert", finetune="full", multi_domain=True, algorithm="bc"))):
             if not group:
                 continue

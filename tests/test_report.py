@@ -311,7 +311,8 @@ def test_every_domain_fills_its_table1_cells_and_the_heatmap_and_aggregate_are_d
             write_run(runs, f"{domain}-{name}", "bc", domain, scores=scores, **kw)
             expected[(domain, name)] = np.mean([v for (t, _, _), v in scores.items() if t == "sensor_failure"])
         write_run(runs, f"{domain}-tune", "bc", domain, baseline="mlp", scores={("standard", "standard", 1): 9.0}, exp_name="study-bc-mlp-tuning-2x256",
-                  extra={"args": {"exp_name": "study-bc-mlp-tuning-2x256", "mlp_layers": 2}})
+                  extra={"args": {"exp_name": "study-bc-mlp-tuning-2x256", "mlp_layers": 2},  # with its references, which its table leaves out
+                         "references": {"zero_action": {"standard/standard": {"return": 0.0, "score": 0.05}}}})
         write_run(runs, f"{domain}-td3", "td3bc", domain, baseline="mlp", scores={("standard", "standard", s): 0.4 for s in (1, 2, 3)})
     proc = run_script("report.py", "--runs", str(runs), "--out", str(tmp_path / "out"), "--reps", "200", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -323,7 +324,7 @@ def test_every_domain_fills_its_table1_cells_and_the_heatmap_and_aggregate_are_d
         il = [c.strip() for c in next(x for x in section(md, "Table 1") if x.startswith(f"| {domain} | IL")).split("|")[1:-1]]
         assert not il[2].startswith("9.000")  # the tuning run's score is in no Table 1 cell
         assert next(x for x in section(md, "Table 1") if x.startswith(f"| {domain} | Off-RL")).split("|")[3].strip().startswith("0.400")
-    assert "| hopper | 2 | 1 | 9.000" in md  # the tuning's own table
+    assert "| hopper | 2 | 1 | 9.000" in md  # the tuning's own table: its one seed, not the zero-torque reference beside it
     for name in ("sensor_heatmap.png", "aggregate.png"):
         assert (tmp_path / "out" / name).read_bytes()[:4] == b"\x89PNG", name
 
