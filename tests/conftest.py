@@ -28,6 +28,17 @@ import common
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+# The files by their time on a clean clone (`--durations=0`, summed per file), slowest first. xdist hands out one file at a time in
+# collection order (pytest.ini: --dist loadfile --no-loadscope-reorder), so the long files start first and the short ones fill in
+# at the end, instead of a long file starting last while the other worker idles (longest-processing-time-first scheduling).
+SLOWEST_FIRST = ["test_downstream_resume.py", "test_downstream_bc.py", "test_collect_sac.py", "test_pretrain.py", "test_study.py", "test_downstream.py",
+                 "test_variant.py", "test_zeroshot.py", "test_report.py", "test_modality.py", "test_export_minari.py", "test_common.py"]
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, -1))  # stable: a file's tests keep their order; a new file goes first
+
 def pytest_unconfigure(config):
     if "_JAX_CACHE" in globals():
         shutil.rmtree(_JAX_CACHE, ignore_errors=True)
@@ -110,6 +121,29 @@ def check_scores(out, seeds=(1, 2)):
     assert all([c[0] for c in curve] == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
                for curve in out["held_out_curves"].values())
     assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
+
+
+def check_finetuned(run_dir, out, checkpoint):
+    """What each fine-tuning mode changed in the pre-trained encoder (policy_seed1.pt against the checkpoint), and whether the held-out
+    error with the policy's own past actions differs from the dataset's (it does unless --past-actions mask)."""
+    import torch
+
+    finetune = out["args"]["finetune"]
+    before = torch.load(checkpoint, weights_only=False)["model"]
+    after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    own = {int(k): v for k, v in out["held_out_mse_own_actions"].items()}
+    for seed, curve in out["held_out_curves"].items():
+        if out["args"]["past_actions"] == "mask":  # no past actions in any window
+            assert own[int(seed)] == pytest.approx(curve[-1][2], rel=1e-5)
+        else:
+            assert own[int(seed)] != pytest.approx(curve[-1][2], rel=1e-5)  # its own past actions are not the dataset's
+    if finetune == "probe":
+        assert changed == set()  # bit-identical
+    elif finetune == "last-layer":
+        assert changed and all(k.startswith("blocks.1.") for k in changed)  # the tiny checkpoint's last block
+    else:
+        assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
 
 
 def run_downstream_dir(script, folder, argv):

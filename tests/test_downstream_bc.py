@@ -4,31 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import check_scores, run_downstream, run_script
+from conftest import check_finetuned, check_scores, run_downstream, run_script
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("finetune", ["probe", "last-layer", "full"])
+@pytest.mark.parametrize("finetune", ["probe", "last-layer"])  # full: tests/test_downstream_resume.py's uninterrupted BC run
 def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
     longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
     longer += ["--past-actions", "mask"] if finetune == "probe" else []  # no past actions in any window: its own and the dataset's look the same
     run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer)
     check_scores(out)
-    before = torch.load(tiny_checkpoint, weights_only=False)["model"]
-    after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
-    changed = {k for k in before if not torch.equal(before[k], after[k])}
-    own = {int(k): v for k, v in out["held_out_mse_own_actions"].items()}
-    for seed, curve in out["held_out_curves"].items():
-        if finetune == "probe":  # --past-actions mask
-            assert own[int(seed)] == pytest.approx(curve[-1][2], rel=1e-5)
-        else:
-            assert own[int(seed)] != pytest.approx(curve[-1][2], rel=1e-5)  # its own past actions are not the dataset's
-    if finetune == "probe":
-        assert changed == set()  # bit-identical
-    elif finetune == "last-layer":
-        assert changed and all(k.startswith("blocks.1.") for k in changed)
-    else:
-        assert any(k.startswith("blocks.0.") for k in changed) and "tok_emb.weight" in changed
+    check_finetuned(run_dir, out, tiny_checkpoint)
 
 
 @pytest.mark.slow

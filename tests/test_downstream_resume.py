@@ -4,12 +4,12 @@ import json
 
 import pytest
 
-from conftest import check_scores, run_downstream, run_downstream_dir, run_script
+from conftest import check_finetuned, check_scores, run_downstream, run_downstream_dir, run_script
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("argv", [["--finetune", "full"], ["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
-def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):
+@pytest.mark.parametrize("argv", [["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
+def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):  # --finetune full: the uninterrupted run below
     _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
     check_scores(out)
     assert out["algorithm"] == "td3bc"
@@ -30,8 +30,13 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
 
     argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "200",
             "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20",
-            "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--wandb-mode", "disabled"]
-    whole, _ = run_downstream_dir(script, tmp_path / "whole", argv)
+            "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--save-model", "--wandb-mode", "disabled"]
+    whole, whole_dir = run_downstream_dir(script, tmp_path / "whole", argv)
+    check_scores(whole)  # the uninterrupted run is also each script's full fine-tuning test
+    if script == "downstream_bc.py":
+        check_finetuned(whole_dir, whole, tiny_checkpoint)
+    else:
+        assert whole["algorithm"] == "td3bc" and whole["critic_input"] == "observation"
     (tmp_path / "killed").mkdir()
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path / "killed", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))

@@ -164,36 +164,34 @@ def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
     assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
 
 
-SMOKE = ["--scale", "smoke", "--objectives", "c-gpt,mtm", "--tasks", "pretrain,zeroshot", "--domains", "hopper", "--poll-seconds", "0.5",
-         "--runs-dir", "elsewhere/runs"]  # not the scripts' own runs/: every step must write where the study looks
+SMOKE = ["--scale", "smoke", "--objectives", "c-gpt,mtm", "--tasks", "pretrain,zeroshot", "--domains", "hopper", "--poll-seconds", "0.5"]
+# the smoke scale writes in study_runs_smoke/, not the scripts' own runs/: every step must write where the study looks
 
 
 def outputs(root):
     """The kinds of files a study wrote: run files by step kind, and the report."""
-    kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "elsewhere" / "runs" / "*" / "*"))
+    kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "study_runs_smoke" / "*" / "*"))
              if os.path.basename(p) in ("checkpoint.pt", "config.json", "metrics.jsonl", "zeroshot.json")}
     return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report_smoke" / "*"))}  # the smoke scale's own report folder
 
 
 @pytest.mark.slow
-def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tmp_path):
+def test_submitit_runs_steps_side_by_side_in_dependency_order(smoke_clone, synthetic_data, tmp_path):
     data = ["--data-dir", str(synthetic_data)]
     (tmp_path / "submitit").mkdir()
     proc = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert proc.returncode == 0 and "submitted 5 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
     records = {r["name"]: r for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))}
-    needs = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "elsewhere" / "runs"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
+    needs = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "study_runs_smoke"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
     assert set(records) == set(needs) and all(r["returncode"] == 0 for r in records.values())
     for name, r in records.items():  # nothing started before the steps it needs had ended
         assert all(records[d]["end"] <= r["start"] for d in needs[name]), name
     a, b = records["pretrain c-gpt on all"], records["pretrain mtm on all"]
     assert a["start"] < b["end"] and b["start"] < a["end"]  # the two pre-trainings ran at the same time
-    # the same kinds of outputs as the local launcher, one step after another
-    (tmp_path / "local").mkdir()
-    local = run_script("study.py", *SMOKE, *data, cwd=tmp_path / "local")
-    assert local.returncode == 0, local.stderr[-3000:]
-    assert outputs(tmp_path / "submitit") == outputs(tmp_path / "local") and ("report", "tables.md") in outputs(tmp_path / "local")
-    assert ("study-c-gpt-multi-e0.05", "checkpoint.pt") in outputs(tmp_path / "local") and not (tmp_path / "local" / "runs").exists()
+    # the same kinds of outputs as the local launcher, one step after another (the module's smoke study, run in a clone)
+    local = smoke_clone["clone"]
+    assert outputs(tmp_path / "submitit") == outputs(local) and ("report", "tables.md") in outputs(local)
+    assert ("study-c-gpt-multi-e0.05", "checkpoint.pt") in outputs(local) and not (local / "runs").exists()
     # a second submission finds everything done and submits nothing
     again = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[-2000:]
@@ -201,8 +199,8 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(synthetic_data, tm
 
 @pytest.mark.slow
 def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data, tmp_path):
-    cmd = commands(study.Args(runs_dir="elsewhere/runs", data_dir=str(synthetic_data), scale="smoke", objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))
-    fake_pretrain(tmp_path / "elsewhere" / "runs", cmd["pretrain c-gpt on all"], 4, 10)  # a partial pre-training whose checkpoint cannot be read
+    cmd = commands(study.Args(runs_dir="study_runs_smoke", data_dir=str(synthetic_data), scale="smoke", objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))
+    fake_pretrain(tmp_path / "study_runs_smoke", cmd["pretrain c-gpt on all"], 4, 10)  # a partial pre-training whose checkpoint cannot be read
     proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), "--launcher", "submitit", cwd=tmp_path)
     assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
@@ -292,14 +290,15 @@ def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkey
     assert "\n" not in message
 
 
-@pytest.mark.slow
-def test_a_smoke_study_in_a_clone_with_the_demo_outputs_leaves_them_unchanged(synthetic_data, tmp_path):
-    """A clone that holds the demo study: the other scales count none of its runs as done, and a smoke study writes only its own folders."""
+@pytest.fixture(scope="module")
+def smoke_clone(synthetic_data, tmp_path_factory):
+    """A copy of the repository with the demo study's outputs, asked for the other scales' plans (--dry-run), then running the smoke
+    study (SMOKE, the local launcher): the module's one local smoke study, for the clone test and the submitit comparison."""
     import hashlib
     import shutil
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    clone = tmp_path / "clone"
+    clone = tmp_path_factory.mktemp("smoke") / "clone"
     shutil.copytree(root, clone, ignore=shutil.ignore_patterns(".git", ".venv*", "__pycache__", "wandb", "study_runs_*", "report_*", "runs"))
 
     def digest():
@@ -307,17 +306,24 @@ def test_a_smoke_study_in_a_clone_with_the_demo_outputs_leaves_them_unchanged(sy
         return {os.path.relpath(p, clone): hashlib.sha256(open(p, "rb").read()).hexdigest() for p in files}
 
     before = digest()
-    assert any("checkpoint.pt" in p for p in before)  # the demo study's outputs are there
-    for scale in ("paper", "smoke"):
-        for where in ([], ["--runs-dir", "study_runs"]):  # its own folder, or pointed at the demo's runs: nothing is done
-            proc = run_script("study.py", "--scale", scale, "--dry-run", *where, cwd=clone)
-            assert proc.returncode == 0, proc.stderr[-2000:]
-            assert " steps, 0 done already" in proc.stdout and "\n[ 1/" in proc.stdout and " done    " not in proc.stdout, (scale, where, proc.stdout[:3000])
-    proc = run_script("study.py", "--scale", "smoke", "--objectives", "c-bert", "--tasks", "pretrain,zeroshot", "--domains", "hopper",
-                      "--data-dir", str(synthetic_data), cwd=clone)
+    dry_runs = {(scale, tuple(where)): run_script("study.py", "--scale", scale, "--dry-run", *where, cwd=clone)
+                for scale in ("paper", "smoke") for where in ([], ["--runs-dir", "study_runs"])}  # its own folder, or pointed at the demo's runs
+    proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), cwd=clone)
+    return {"clone": clone, "before": before, "after": digest(), "dry_runs": dry_runs, "proc": proc}
+
+
+@pytest.mark.slow
+def test_a_smoke_study_in_a_clone_with_the_demo_outputs_leaves_them_unchanged(smoke_clone):
+    """A clone that holds the demo study: the other scales count none of its runs as done, and a smoke study writes only its own folders."""
+    clone = smoke_clone["clone"]
+    assert any("checkpoint.pt" in p for p in smoke_clone["before"])  # the demo study's outputs are there
+    for (scale, where), proc in smoke_clone["dry_runs"].items():  # asked before the smoke study ran: nothing is done
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert " steps, 0 done already" in proc.stdout and "\n[ 1/" in proc.stdout and " done    " not in proc.stdout, (scale, where, proc.stdout[:3000])
+    proc = smoke_clone["proc"]
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert glob.glob(str(clone / "study_runs_smoke" / "*__study-c-bert-multi-e0.05__*" / "checkpoint.pt")) and (clone / "report_smoke" / "tables.md").exists()
-    assert digest() == before  # byte for byte
+    assert glob.glob(str(clone / "study_runs_smoke" / "*__study-c-gpt-multi-e0.05__*" / "checkpoint.pt")) and (clone / "report_smoke" / "tables.md").exists()
+    assert smoke_clone["after"] == smoke_clone["before"]  # byte for byte
 
 
 def test_the_launcher_does_not_import_the_study():
