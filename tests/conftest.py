@@ -28,16 +28,19 @@ import common
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-# The files by their time on a clean clone (`--durations=0`, summed per file), slowest first. xdist hands out one file at a time in
-# collection order (pytest.ini: --dist loadfile --no-loadscope-reorder), so the long files start first and the short ones fill in
-# at the end, instead of a long file starting last while the other worker idles (longest-processing-time-first scheduling).
-SLOWEST_FIRST = ["test_downstream_resume.py", "test_downstream_bc.py", "test_collect_sac.py", "test_pretrain.py", "test_study.py", "test_downstream.py",
+# The files by their time on a clean clone (`--durations=0`, summed per file), slowest first. xdist hands each worker the next file in
+# collection order (pytest.ini: --dist loadfile --no-loadscope-reorder), so the long files start first and the short ones fill in at the
+# end, instead of a long file starting last while the other worker idles. One exception: test_collect_sac.py second, so that the two
+# workers start on different compiles; test_downstream_bc.py then finds the evaluation test_downstream_resume.py compiled in the cache
+# (started together, both compiled it: 2 x 30 s).
+SLOWEST_FIRST = ["test_downstream_resume.py", "test_collect_sac.py", "test_downstream_bc.py", "test_pretrain.py", "test_study.py", "test_downstream.py",
                  "test_variant.py", "test_zeroshot.py", "test_report.py", "test_modality.py", "test_export_minari.py", "test_common.py"]
 
 
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, -1))  # stable: a file's tests keep their order; a new file goes first
+
 
 def pytest_unconfigure(config):
     if "_JAX_CACHE" in globals():
