@@ -149,7 +149,7 @@ BUDGETS = {
                                    "--no-sensor-failure", "--no-dynamics-change"],  # the MLP's budget, 5 seeds, the standard task
                  "bc mlp equal budget": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
                                          str(BC_STEPS // 30), "--save-model"],  # the MLP's recipe at the transformers' steps and batch
-                 "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "8"],
+                 "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16"],
                  "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
              "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8
              "curve-bc": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--val-interval", str(BC_STEPS // 30),

@@ -352,3 +352,24 @@ def test_the_curve_goes_on_to_32_epochs_as_soon_as_ce_says_16_is_not_flat(tmp_pa
         (run / "metrics.jsonl").write_text(json.dumps({"step": 100, "val/loss": 3.40}) + "\n")  # -2.9%
     assert study.curve_flat(args, 8, 16) is False
     assert commands(args)["pretrain c-bert budget 32 epochs"][-2:] == ["--epochs", "32"]
+
+
+def test_every_domain_gets_hoppers_table1_steps(tmp_path):
+    """Issue 40: halfcheetah, walker2d and ant run hopper's Table 1 policies with hopper's recipe; only --domain and the MLP's tuned depth differ."""
+    def flag(cmd, name):
+        return cmd[cmd.index(name) + 1] if name in cmd else None
+
+    plan = {st.name: st for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="all", tasks="pretrain,bc,td3bc"))}
+    kinds = ("downstream_bc {}: c-bert (all, full)", "downstream_bc {}: mtm (all, full)", "downstream_bc {}: mlp", "downstream_td3bc {}: mlp")
+    for kind in kinds:
+        hopper = plan[kind.format("hopper")].command
+        for domain in ("halfcheetah", "walker2d", "ant"):
+            st = plan[kind.format(domain)]
+            assert flag(st.command, "--domain") == domain and flag(st.command, "--seeds") == ("20" if kind == "downstream_bc {}: mlp" else "3")
+            assert flag(st.command, "--num-eval-envs") == "16" and "--no-sensor-failure" not in st.command and "--no-dynamics-change" not in st.command
+            if "mlp" in kind and st.command[1] == "downstream_bc.py":
+                assert flag(st.command, "--mlp-layers") == (str(study.MLP_LAYERS[domain]) if domain in study.MLP_LAYERS else None)
+            else:
+                assert st.needs == plan[kind.format("hopper")].needs  # the same multi-domain checkpoints (none for the MLP)
+            strip = lambda cmd: [x for i, x in enumerate(cmd) if x not in ("--domain", "--mlp-layers") and cmd[i - 1] not in ("--domain", "--mlp-layers")]  # noqa: E731
+            assert strip(st.command) == strip(hopper), (domain, kind)
