@@ -134,7 +134,7 @@ RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's const
 
 BC_RECIPE = RECIPES["cosine"]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
 MLP_TUNING = (2, 3)  # hidden layers of 256 the raw MLP is tried with on each domain (the paper tuned its MLP per domain and task)
-MLP_LAYERS = {"hopper": 3, "halfcheetah": 3, "walker2d": 2}  # domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
+MLP_LAYERS = {"hopper": 3, "halfcheetah": 3, "walker2d": 2, "ant": 3}  # domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
 BC_STEPS = 6000  # the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000); bc-budget checks them against twice as many
 
 BUDGETS = {
