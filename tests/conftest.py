@@ -9,6 +9,7 @@ import tempfile
 
 import numpy as np
 import pytest
+import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (--capture-video): MuJoCo reads it when first imported
 # JAX's persistent compilation cache, one per test session: every script the tests start compiles the same Brax steps, and a
@@ -129,8 +130,6 @@ def check_scores(out, seeds=(1, 2)):
 def check_finetuned(run_dir, out, checkpoint):
     """What each fine-tuning mode changed in the pre-trained encoder (policy_seed1.pt against the checkpoint), and whether the held-out
     error with the policy's own past actions differs from the dataset's (it does unless --past-actions mask)."""
-    import torch
-
     finetune = out["args"]["finetune"]
     before = torch.load(checkpoint, weights_only=False)["model"]
     after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}

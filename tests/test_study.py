@@ -233,10 +233,12 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     assert pickle.loads(pickle.dumps(job)).name == job.name  # the running process does not travel with the job
 
 
-def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
-    def flag(cmd, name):
-        return cmd[cmd.index(name) + 1]
+def flag(cmd, name):
+    """The value after `name` in a command, None where the command does not pass it."""
+    return cmd[cmd.index(name) + 1] if name in cmd else None
 
+
+def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     demo = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls"))}
     mlp, probe, full = demo["downstream_bc hopper: mlp"], demo["downstream_bc hopper: c-bert (all, probe)"], demo["downstream_bc hopper: c-bert (all, full)"]
     assert flag(mlp, "--seeds") == "20" and flag(probe, "--num-steps") == "20000" and flag(full, "--num-steps") == str(study.BC_STEPS)
@@ -356,8 +358,8 @@ def test_the_curve_goes_on_to_32_epochs_as_soon_as_ce_says_16_is_not_flat(tmp_pa
 
 def test_every_domain_gets_hoppers_table1_steps(tmp_path):
     """Issue 40: halfcheetah, walker2d and ant run hopper's Table 1 policies with hopper's recipe; only --domain and the MLP's tuned depth differ."""
-    def flag(cmd, name):
-        return cmd[cmd.index(name) + 1] if name in cmd else None
+    def strip(cmd):  # the command without the two flags that may differ
+        return [x for i, x in enumerate(cmd) if x not in ("--domain", "--mlp-layers") and cmd[i - 1] not in ("--domain", "--mlp-layers")]
 
     plan = {st.name: st for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="all", tasks="pretrain,bc,td3bc"))}
     kinds = ("downstream_bc {}: c-bert (all, full)", "downstream_bc {}: mtm (all, full)", "downstream_bc {}: mlp", "downstream_td3bc {}: mlp")
@@ -371,5 +373,4 @@ def test_every_domain_gets_hoppers_table1_steps(tmp_path):
                 assert flag(st.command, "--mlp-layers") == (str(study.MLP_LAYERS[domain]) if domain in study.MLP_LAYERS else None)
             else:
                 assert st.needs == plan[kind.format("hopper")].needs  # the same multi-domain checkpoints (none for the MLP)
-            strip = lambda cmd: [x for i, x in enumerate(cmd) if x not in ("--domain", "--mlp-layers") and cmd[i - 1] not in ("--domain", "--mlp-layers")]  # noqa: E731
             assert strip(st.command) == strip(hopper), (domain, kind)
