@@ -1,11 +1,14 @@
 """Shared fixtures: small synthetic datasets in collect_sac.py's format, written by the tests."""
 
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 
 import numpy as np
 import pytest
@@ -35,7 +38,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # workers start on different compiles; test_downstream_bc.py then finds the evaluation test_downstream_resume.py compiled in the cache
 # (started together, both compiled it: 2 x 30 s).
 SLOWEST_FIRST = ["test_downstream_resume.py", "test_collect_sac.py", "test_downstream_bc.py", "test_pretrain.py", "test_study.py", "test_downstream.py",
-                 "test_variant.py", "test_zeroshot.py", "test_report.py", "test_modality.py", "test_export_minari.py", "test_common.py"]
+                 "test_variant.py", "test_zeroshot.py", "test_report.py", "test_modality.py", "test_export_minari.py", "test_common.py",
+                 "test_forkserver.py"]
 
 
 def pytest_collection_modifyitems(items):
@@ -83,10 +87,48 @@ def synthetic_data(tmp_path_factory):
     return folder
 
 
+_FORK_SERVER = None
+
+
+def run_python(argv, cwd, env, timeout=600):
+    """`python *argv` as subprocess.run(capture_output=True, text=True) runs it, started by tests/forkserver.py, which has torch, JAX and
+    Brax imported already: a fresh interpreter spends 5-8 s of CPU on that in each of the suite's hundred scripts. The script is still a
+    process of its own. PASTA_TESTS_FORK=0: a fresh interpreter each time."""
+    global _FORK_SERVER
+    argv, cwd = [str(a) for a in argv], str(cwd)
+    if os.environ.get("PASTA_TESTS_FORK", "1") == "0":
+        return subprocess.run([sys.executable, *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    if _FORK_SERVER is None or _FORK_SERVER.poll() is not None:  # one per test process, started when first needed
+        server_env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}  # each script's torch threads are set after the fork
+        _FORK_SERVER = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "forkserver.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        text=True, env=server_env)
+        assert json.loads(_FORK_SERVER.stdout.readline()) == {"ready": True}
+    with tempfile.TemporaryDirectory(prefix="pasta-run-") as out:
+        request = {"argv": argv, "cwd": cwd, "env": env, "stdout": os.path.join(out, "stdout"), "stderr": os.path.join(out, "stderr")}
+        _FORK_SERVER.stdin.write(json.dumps(request) + "\n")
+        _FORK_SERVER.stdin.flush()
+        pid = json.loads(_FORK_SERVER.stdout.readline())["pid"]
+        timed_out = threading.Event()
+
+        def kill():
+            timed_out.set()
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+        timer = threading.Timer(timeout, kill)
+        timer.start()
+        returncode = json.loads(_FORK_SERVER.stdout.readline())["returncode"]
+        timer.cancel()
+        stdout, stderr = (open(os.path.join(out, name), errors="replace").read() for name in ("stdout", "stderr"))
+    if timed_out.is_set():
+        raise subprocess.TimeoutExpired([sys.executable, *argv], timeout, stdout, stderr)
+    return subprocess.CompletedProcess([sys.executable, *argv], returncode, stdout, stderr)
+
+
 def run_script(script, *argv, cwd, env=None, timeout=600):
     full_env = dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {}))
     full_env = {k: v for k, v in full_env.items() if v is not None}  # env={"NAME": None}: the script runs without NAME
-    return subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=full_env)
+    return run_python([os.path.join(ROOT, script), *argv], cwd=cwd, env=full_env, timeout=timeout)
 
 
 # ------------------------------------------------------------------------------------ downstream runs

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from collect_sac import clearly_above, select_latest, split_episodes
+from conftest import run_python
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def run_script(*argv, cwd=ROOT):
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # --capture-video renders through the script's own default (EGL)
-    return subprocess.run([sys.executable, os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, capture_output=True, text=True, timeout=900, env=env)
+    return run_python([os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, env=env, timeout=900)
 
 
 def test_select_latest_keeps_the_newest_episodes_covering_the_fraction():
@@ -136,9 +137,9 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
         info = json.loads(str(f["info"]))
     assert 50 <= info["it"] < 100 and all(c[0] <= info["it"] * 8 for c in info["curve"])  # stopped after a chunk, before the end
     # resuming with other settings is refused in one line
-    other = subprocess.run([*argv[:-2], "--num-envs", "4"], cwd=str(tmp_path), capture_output=True, text=True)
+    other = run_python([*argv[1:-2], "--num-envs", "4"], cwd=tmp_path, env=dict(os.environ))
     assert other.returncode != 0 and "was written with other settings (--num-envs 8)" in other.stderr and "Traceback" not in other.stderr
-    done = subprocess.run(argv, cwd=str(tmp_path), capture_output=True, text=True, timeout=900)
+    done = run_python(argv[1:], cwd=tmp_path, env=dict(os.environ), timeout=900)
     assert done.returncode == 0 and f"resuming from {ckpt} at {info['it'] * 8:,} steps" in done.stdout, done.stderr[-3000:]
     a, b = np.load(reference / "hopper.npz"), np.load(tmp_path / "hopper.npz")
     meta_a, meta_b = json.loads(str(a["metadata"])), json.loads(str(b["metadata"]))
