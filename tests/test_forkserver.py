@@ -21,6 +21,7 @@ if "sleep" in sys.argv:
 '''
 
 
+@pytest.mark.slow
 def test_a_forked_script_is_a_fresh_process(tmp_path, monkeypatch):
     (tmp_path / "probe.py").write_text(PROBE)
     (tmp_path / "cwd").mkdir()

@@ -49,20 +49,18 @@ def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data,
 
 @pytest.mark.slow
 def test_the_study_plans_a_copied_script(tmp_path):
-    copy = os.path.join(ROOT, "pasta_zz_test_variant.py")  # beside study.py, where a user puts a copy; removed after
-    source = open(os.path.join(ROOT, "pasta_cgpt.py")).read()
-    try:
-        with open(copy, "w") as f:
-            f.write(source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "zz-gpt",'))
-        proc = run_script("study.py", "--dry-run", "--objectives", "zz-gpt", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        for step in ("pretrain zz-gpt on all", "zero-shot zz-gpt (all)", "downstream_bc hopper: zz-gpt (all, full)"):
-            assert step in proc.stdout, proc.stdout
-        assert "pasta_zz_test_variant.py --domains all" in proc.stdout
-        shutil.copy(copy, copy.replace("zz_test_variant", "zz_test_variant2"))  # two scripts, one objective: a clear error
-        proc = run_script("study.py", "--dry-run", "--objectives", "zz-gpt", cwd=tmp_path)
-        assert proc.returncode != 0 and "both pre-train objective 'zz-gpt'" in proc.stderr
-    finally:
-        for path in (copy, copy.replace("zz_test_variant", "zz_test_variant2")):
-            if os.path.exists(path):
-                os.remove(path)
+    repo = tmp_path / "repo"  # a copy of the scripts, so that the copy below is never seen by a study another test runs in ROOT
+    repo.mkdir()
+    for name in os.listdir(ROOT):
+        if name.endswith(".py"):
+            shutil.copy(os.path.join(ROOT, name), repo / name)
+    source = (repo / "pasta_cgpt.py").read_text()
+    (repo / "pasta_zz_test_variant.py").write_text(source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "zz-gpt",'))
+    proc = run_script(repo / "study.py", "--dry-run", "--objectives", "zz-gpt", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)  # beside study.py
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for step in ("pretrain zz-gpt on all", "zero-shot zz-gpt (all)", "downstream_bc hopper: zz-gpt (all, full)"):
+        assert step in proc.stdout, proc.stdout
+    assert "pasta_zz_test_variant.py --domains all" in proc.stdout
+    shutil.copy(repo / "pasta_zz_test_variant.py", repo / "pasta_zz_test_variant2.py")  # two scripts, one objective: a clear error
+    proc = run_script(repo / "study.py", "--dry-run", "--objectives", "zz-gpt", cwd=tmp_path)
+    assert proc.returncode != 0 and "both pre-train objective 'zz-gpt'" in proc.stderr
