@@ -231,23 +231,29 @@ def curve_table(points, diagnostics):
     return "\n".join(lines) + "\n"
 
 
-def sensor_protocol_table(rows, sensor_rows, reps, seed):
-    """Markdown of the sensor-failure score under each failed-sensor value (zero: the study's own runs; mean, mask: --load-model runs)."""
+def sensor_protocol_table(rows, control_rows, sensor_rows, reps, seed):
+    """Markdown of the sensor-failure score under each failed-sensor value (zero: the study's own runs and its controls; mean, mask:
+    --load-model runs), a row per policy and training budget (steps x batch): the MLP at its own budget and at the transformers' apart."""
     if not sensor_rows:
         return ""
     lines = ["", "## Sensor failure, three ways", "",
              "Mean expert-normalised score over the 11 sensor failures [95% CI], the same saved policies evaluated with the failed sensor "
-             "reading 0 (the paper's protocol), its dataset mean, or the MASK token (component level only) at every step of the episode.", "",
+             "reading 0 (the paper's protocol), its dataset mean, or the MASK token (component level only) at every step of the episode; "
+             "policies by their training steps x batch.", "",
              "| Domain | Policy | zero | mean | mask |", "| --- | --- | --- | --- | --- |"]
-    both = select(rows, task="sensor_failure", algorithm="bc") + select(sensor_rows, task="sensor_failure", algorithm="bc")
+    both = select(rows + control_rows + sensor_rows, task="sensor_failure", algorithm="bc")
     for domain in DOMAINS:
         for label, group in sorted(groups_of(select(both, domain=domain)).items()):
-            cells = []
-            for value in ("zero", "mean", "mask"):
-                m = score_matrix(select(group, sensor_value=value))
-                cells.append(cell(None if m is None else estimate(m, "mean", reps, seed)))
-            if any(c != "—" for c in cells[1:]):
-                lines.append(f"| {domain} | {label} | " + " | ".join(cells) + " |")
+            references = label in ("zero-action", "dataset-mean-action")  # the same in every run's rollouts: one row
+            for budget in [None] if references else sorted({(r["num_steps"], r["batch_size"]) for r in group}, key=str):
+                sub = group if references else [r for r in group if (r["num_steps"], r["batch_size"]) == budget]
+                cells = []
+                for value in ("zero", "mean", "mask"):
+                    m = score_matrix(select(sub, sensor_value=value))
+                    cells.append(cell(None if m is None else estimate(m, "mean", reps, seed)))
+                if any(c != "—" for c in cells[1:]):
+                    name = label if references else f"{label}, {budget[0]} x {budget[1]}"
+                    lines.append(f"| {domain} | {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -922,7 +928,7 @@ if __name__ == "__main__":
     md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
           + curve_table(points, diagnostics) + bc_budget_table(parts["budget"], rows) + recipe_table(parts["recipe"], args.reps, args.seed)
           + mlp_tuning_table(parts["mlp-tuning"], args.reps, args.seed) + control_table(rows, parts["control"], args.reps, args.seed)
-          + sensor_protocol_table(rows, parts["sensor"], args.reps, args.seed))
+          + sensor_protocol_table(rows, parts["control"], parts["sensor"], args.reps, args.seed))
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
     written = figures(rows, zeroshot, args.out, args.reps, args.seed, parts["budget"], parts["recipe"], points, diagnostics)

@@ -151,7 +151,7 @@ BUDGETS = {
                                          str(BC_STEPS // 30), "--save-model"],  # the MLP's recipe at the transformers' steps and batch
                  "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16"],
                  "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
-             "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8
+             "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; its first flat budget is the study's (study_epochs)
              "curve-bc": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--val-interval", str(BC_STEPS // 30),
                           "--val-samples", "512", "--save-model", *BC_RECIPE],  # "bc trained", seed 1
              "bc-budget": ["--num-steps", str(2 * BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--no-sensor-failure",
@@ -174,7 +174,7 @@ BUDGETS = {
                             "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"],
               "recipe": (["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
                           "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"], {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")}),
-              "curve": (0.05, 0.1), "curve-bc": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "1", "--episode-length", "20",
+              "curve": (0.025, 0.05), "curve-bc": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "1", "--episode-length", "20",
                                                  "--wandb-mode", "disabled"]},
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
 
@@ -340,9 +340,27 @@ def tag(epochs) -> str:
     return f"e{float(epochs):g}"
 
 
-def study_epochs(b: dict) -> str:
-    """The pre-training epochs of the scale's study (every objective's; the budget curve's first flat budget at demo scale)."""
-    return b["pretrain"][b["pretrain"].index("--epochs") + 1]
+def curve_budgets(args: Args, b: dict) -> list:
+    """The budget curve's epochs that the study runs: its first three, and the fourth only once the third is known not flat against the second."""
+    full = list(b.get("curve") or ())
+    return full[:3] + (full[3:4] if len(full) > 3 and curve_flat(args, full[1], full[2]) is False else [])
+
+
+def study_epochs(args: Args, b: dict) -> str:
+    """The pre-training epochs of the study, every objective's: the scale's --epochs, or where the scale has a budget curve, the curve's
+    first flat budget (the first whose doubling is flat: `curve_flat`), else its last. Until the curve says so, the largest budget it runs:
+    the study's runs are planned at that budget and need not wait (demo, 2026-12-17: 4 and 8 are not flat, so 32 until 16 is measured
+    against it; should 16 prove flat, the study's budget becomes 16 and its 32-epoch runs a point of the curve)."""
+    budgets = curve_budgets(args, b)
+    if not budgets:
+        return b["pretrain"][b["pretrain"].index("--epochs") + 1]
+    for e1, e2 in zip(budgets, budgets[1:]):
+        flat = curve_flat(args, e1, e2)
+        if flat is None:
+            break
+        if flat:
+            return str(e1)
+    return str(budgets[-1])
 
 
 def pretrain_command(args: Args, obj: str, dom: str, epochs) -> list:
@@ -400,7 +418,7 @@ def plan(args: Args):
     a run in `--runs-dir` was made by its command (`match_run`), whatever that run's name."""
     args = with_folders(args)
     b = BUDGETS[args.scale]
-    runs_dir, epochs_study = args.runs_dir, study_epochs(b)
+    runs_dir, epochs_study = args.runs_dir, study_epochs(args, b)
     domains = list(DOMAINS) if args.domains == "all" else [d for d in args.domains.split(",") if d]
     detail = set(args.detail_domains.split(","))
     objectives = list(PRETRAIN) if args.objectives == "all" else [o for o in args.objectives.split(",") if o]
@@ -420,10 +438,14 @@ def plan(args: Args):
         run, note = match_run(runs_dir, exp, cmd)
         steps.append(Step(name, cmd, "done" if run and os.path.exists(os.path.join(run, "zeroshot.json")) else "todo", needs, "zeroshot", run, note))
 
-    def downstream(name, script_name, domain, exp, finetune, baseline, budget, key, needs):
-        cmd = [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
-               "--finetune", finetune, "--baseline", baseline, *budget] + (["--checkpoint", checkpoints[key]] if key else [])
+    def downstream(name, script_name, domain, exp, finetune, baseline, budget, key, needs, also=None):
+        """`also`: another budget whose finished run holds this step's (the study's 3-seed run holds the curve's seed 1)."""
+        make = lambda flags: [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp,  # noqa: E731
+                              "--runs-dir", runs_dir, "--finetune", finetune, "--baseline", baseline, *flags] + (["--checkpoint", checkpoints[key]] if key else [])
+        cmd = make(budget)
         run, note = match_run(runs_dir, exp, cmd, ignore={"checkpoint"} if baseline == "scratch" else ())  # scratch reads only the architecture
+        if run is None and also and (other := match_run(runs_dir, "", make(also))[0]) and downstream_step(other, make(also))[1] == "done":
+            run, note = other, ""
         cmd, state = downstream_step(run, cmd)
         steps.append(Step(name, cmd, state, needs, "downstream", run, note))
 
@@ -433,9 +455,8 @@ def plan(args: Args):
             found = os.path.exists(os.path.join(args.data_dir, f"{d}.npz"))  # single-domain pre-training gets the multi-domain model's steps
             pretrain(obj, d, matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study, f"pretrain {obj} on {d}", "pretrain" in tasks)
     curve = []  # the pre-training budget curve: C-BERT at each budget (the study's own budget is its run above), the last only if not flat before it
-    if "pretrain-budget" in tasks and b.get("curve") and "c-bert" in PRETRAIN:
-        full = list(b["curve"])
-        curve = [e for e in full[:3] + (full[3:4] if len(full) > 3 and curve_flat(args, full[1], full[2]) is False else []) if str(e) != epochs_study]
+    if "pretrain-budget" in tasks and "c-bert" in PRETRAIN:
+        curve = [e for e in curve_budgets(args, b) if str(e) != epochs_study]
     for epochs in curve:
         pretrain("c-bert", "all", epochs, f"pretrain c-bert budget {epochs} epochs")
     total, every = b["budget"]
@@ -484,7 +505,7 @@ def plan(args: Args):
                        b["downstream"]["bc mlp equal budget"] + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
         for epochs in curve if d == args.detail_domains.split(",")[0] else ():  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
             downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
-                       "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"])
+                       "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"], also=b["downstream"]["bc trained"])
         key = ("c-bert", "all", epochs_study)
         if key in checkpoints and "bc-budget" in tasks:  # twice the BC steps, one seed: is the budget flat?
             for baseline in ("none", "scratch") if d in detail else ("none",):

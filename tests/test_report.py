@@ -364,3 +364,27 @@ def test_embedding_diagnostics_and_the_budget_curve_on_a_tiny_checkpoint(tmp_pat
     assert [p[0] for p in points] == [4.0, 8.0] and points[1][6]["held_out_mse"] == 0.099
     md = report.curve_table(points, {})
     assert "| 8 | 80 | 3.950 (5.200) | -1.2% |" in md and md.rstrip().endswith("| yes |")
+
+
+def test_sensor_protocols_keep_each_policy_and_budget_apart(tmp_path):
+    """The MLP at its own budget and at the transformers' are two rows, each with its own zero / mean scores; MASK only where it was run."""
+    rng = np.random.default_rng(5)
+    runs = {}
+    for exp, steps, batch, value in (("study-bc-mlp", 20000, 256, "zero"), ("study-bc-mlp-equal-budget", 6000, 64, "zero"),
+                                     ("study-sensor-mean-bc-mlp", 20000, 256, "mean"), ("study-sensor-mean-bc-mlp-equal-budget", 6000, 64, "mean")):
+        runs[exp] = sensor_scores(rng)
+        write_run(tmp_path, exp, "bc", "hopper", baseline="mlp", scores=runs[exp], exp_name=exp,
+                  extra={"args": {"exp_name": exp, "num_steps": steps, "batch_size": batch, "sensor_value": value}})
+    bert = sensor_scores(rng)
+    write_run(tmp_path, "bert", "bc", "hopper", scores=bert, extra={"args": {"exp_name": "study-bc-c-bert", "num_steps": 6000, "batch_size": 64}})
+    write_run(tmp_path, "bert-mask", "bc", "hopper", scores=sensor_scores(rng),
+              extra={"args": {"exp_name": "study-sensor-mask-bc-c-bert", "num_steps": 6000, "batch_size": 64, "sensor_value": "mask"}})
+    rows, _ = report.load_runs(str(tmp_path))
+    part = lambda kind: [r for r in rows if next((k for p, k in report.KINDS.items() if r["exp_name"].startswith(p)), "study") == kind]  # noqa: E731
+    md = report.sensor_protocol_table(part("study"), part("control"), part("sensor"), 200, 0)
+    lines = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[3:6]] for line in md.splitlines() if line.startswith("| hopper |")}
+    mean_of = lambda scores: report.cell(report.estimate(np.array([[scores[("sensor_failure", f"sensor_{i}", s)] for i in sorted(range(11), key=str)]  # noqa: E731
+                                                                    for s in (1, 2, 3)]), "mean", 200, 0))
+    assert lines["mlp, 20000 x 256"] == [mean_of(runs["study-bc-mlp"]), mean_of(runs["study-sensor-mean-bc-mlp"]), "—"]
+    assert lines["mlp, 6000 x 64"] == [mean_of(runs["study-bc-mlp-equal-budget"]), mean_of(runs["study-sensor-mean-bc-mlp-equal-budget"]), "—"]
+    assert lines["c-bert full, 6000 x 64"][0] == mean_of(bert) and lines["c-bert full, 6000 x 64"][1] == "—" and lines["c-bert full, 6000 x 64"][2] != "—"

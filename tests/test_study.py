@@ -38,8 +38,8 @@ def test_dry_run_lists_and_skips(tmp_path):
                       tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
     steps = study.plan(args)
     names = [st.name for st in steps]
-    # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 8 and 16 epochs (4 is the study's own; 32 waits for 8
-    # and 16), a zero-shot of each, 13 downstream runs (the demo scale runs no transformer TD3-BC), the MLP at the transformers' budget, the
+    # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 4 and 8 epochs (16, the largest the curve runs until 8
+    # and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 13 downstream runs (the demo scale runs no transformer TD3-BC), the MLP at the transformers' budget, the
     # curve's two BC runs, the report; the longer C-GPT and C-BERT runs (2500 steps at demo scale) and a zero-shot of each kept checkpoint;
     # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the five fine-tuning recipes
     assert len(steps) == 9 + 9 + 13 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 5 and names[-1] == "report"
@@ -51,7 +51,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
     assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")  # every step writes where the study looks
     cmds = {st.name: st.command for st in steps}
-    assert cmds["pretrain c-bert budget 16 epochs"][cmds["pretrain c-bert budget 16 epochs"].index("--epochs") + 1] == "16"
+    assert flag(cmds["pretrain c-bert budget 4 epochs"], "--epochs") == "4" and flag(cmds["pretrain c-bert on all"], "--epochs") == "16"
     curve_bc = cmds["downstream_bc hopper budget 8 epochs: c-bert (all, full)"]
     assert curve_bc[curve_bc.index("--seeds") + 1] == "1" and "<study-c-bert-multi-e8 checkpoint>" in curve_bc
     budget = {st.name: (st.command, st.needs) for st in steps if "budget step" in st.name or st.name.endswith(" budget")}
@@ -150,7 +150,7 @@ def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, t
     steps = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper",
                                                          tasks="pretrain,single-domain"))}
     single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
-    assert multi[multi.index("--epochs") + 1] == "4" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 4.0)
+    assert multi[multi.index("--epochs") + 1] == "16" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 16.0)
 
 
 def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
@@ -336,24 +336,43 @@ def test_the_launcher_does_not_import_the_study():
     assert "study" not in imported  # study.py hands the launcher what it needs: the import runs one way
 
 
-def test_the_curve_goes_on_to_32_epochs_as_soon_as_ce_says_16_is_not_flat(tmp_path):
-    """Validation CE down 2% or more from 8 to 16 epochs: not flat, and 32 is planned before any BC run of the curve exists."""
+def test_the_curve_goes_on_to_32_epochs_and_its_first_flat_budget_is_the_studys(tmp_path):
+    """Validation CE down 2% or more from 8 to 16 epochs: not flat, so 32 is planned before any BC run of the curve exists. Until the curve
+    settles, the study pre-trains at the largest budget the curve runs; once a doubling is flat, at that doubling's first budget."""
     runs = tmp_path / "runs"
-    args = study.Args(runs_dir=str(runs), domains="hopper", tasks="pretrain-budget")
-    cmds = commands(args)
+    args = study.Args(runs_dir=str(runs), domains="hopper", tasks="pretrain,pretrain-budget,bc")
+    epochs = lambda name: flag(commands(args)[name], "--epochs")  # noqa: E731
+    assert epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16"  # nothing measured: the largest the curve runs
+    assert [n for n in commands(args) if n.startswith("pretrain c-bert budget")] == ["pretrain c-bert budget 4 epochs", "pretrain c-bert budget 8 epochs"]
 
-    def pretrain(epochs, val, stamp):
-        cmd = cmds[f"pretrain c-bert budget {epochs} epochs"]
+    def pretrain(e, val, stamp):
+        cmd = study.pretrain_command(study.with_folders(args), "c-bert", "all", e)
         metrics = json.dumps({"step": 100, "val/loss": val}) + "\n"
-        fake_run(runs, f"all__study-c-bert-multi-e{epochs}__1__{stamp}", cmd, config={"total_steps": 100}, **{"checkpoint.pt": b"x", "metrics.jsonl": metrics})
+        return fake_run(runs, f"all__study-c-bert-multi-e{e}__1__{stamp}", cmd, config={"total_steps": 100}, **{"checkpoint.pt": b"x", "metrics.jsonl": metrics})
 
-    pretrain(8, 3.50, 1)
-    pretrain(16, 3.45, 2)  # -1.4%: CE alone cannot rule it flat; BC is not there, so the answer waits
+    def bc(e, run, held_out, seeds, stamp):  # a finished BC run on that checkpoint, the curve's one seed or the study's three
+        cmd = commands(args)[f"downstream_bc hopper budget {e} epochs: c-bert (all, full)" if seeds == 1 else "downstream_bc hopper: c-bert (all, full)"]
+        cmd = cmd[: cmd.index("--checkpoint") + 1] + [str(run / "checkpoint.pt")] + cmd[cmd.index("--checkpoint") + 2 :]
+        scores = {"domain": "hopper", "scores": [{"seed": s, "task": "standard", "held_out_mse": held_out if s == 1 else 1.0} for s in range(1, seeds + 1)]}
+        recorded = study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}  # as the script records it
+        fake_run(runs, f"hopper__x-e{e}__c-bert-full__1__{stamp}", cmd, **{"scores.json": json.dumps(scores | {"args": recorded})})
+
+    bc(4, pretrain(4, 3.80, 1), 0.105, 3, 2)  # the 4-epoch point's BC: seed 1 of a study run (3 seeds)
+    bc(8, pretrain(8, 3.50, 3), 0.095, 1, 4)
+    assert epochs("pretrain c-bert on all") == "16" and study.curve_flat(args, 4, 8) is False
+    steps = {st.name: st for st in study.plan(args)}
+    assert steps["downstream_bc hopper budget 4 epochs: c-bert (all, full)"].state == "done"  # recognised by what it ran: the study's run holds seed 1
+    sixteen = pretrain(16, 3.45, 5)  # -1.4%: CE alone cannot rule it flat; BC is not there, so the answer waits
     assert study.curve_flat(args, 8, 16) is None and "pretrain c-bert budget 32 epochs" not in commands(args)
-    for run in runs.glob("all__study-c-bert-multi-e16__*"):
-        (run / "metrics.jsonl").write_text(json.dumps({"step": 100, "val/loss": 3.40}) + "\n")  # -2.9%
+    (sixteen / "metrics.jsonl").write_text(json.dumps({"step": 100, "val/loss": 3.40}) + "\n")  # -2.9%
     assert study.curve_flat(args, 8, 16) is False
-    assert commands(args)["pretrain c-bert budget 32 epochs"][-2:] == ["--epochs", "32"]
+    assert epochs("pretrain c-bert on all") == epochs("pretrain c-gpt on all") == "32" and epochs("pretrain c-bert budget 16 epochs") == "16"
+    assert "pretrain c-bert budget 32 epochs" not in commands(args)  # the study's own run is the curve's 32
+    bc(16, sixteen, 0.094, 1, 6)
+    bc(32, pretrain(32, 3.39, 7), 0.093, 3, 8)  # -0.3% CE, -1.1% BC: 16 is flat
+    assert study.curve_flat(args, 16, 32) is True
+    assert epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16" and epochs("pretrain c-bert budget 32 epochs") == "32"
+    assert study.plan(args)[[st.name for st in study.plan(args)].index("pretrain c-bert on all")].run == str(sixteen)
 
 
 def test_every_domain_gets_hoppers_table1_steps(tmp_path):
