@@ -5,8 +5,9 @@ starts about a hundred scripts. This process imports those packages once (never 
 per line on stdin and forks a copy of itself for each. The copy is a new process: the request's working directory, environment, argv,
 stdout and stderr; it runs the script as `python script.py` does (as __main__, the script's folder first on sys.path, then
 PYTHONPATH), and exits with the status `python` would give (a `sys.exit("message")` prints the message and exits 1; an uncaught
-exception prints its traceback and exits 1). After the fork this process answers {"pid": ...} on its stdout, and {"returncode": ...} once the copy has
-ended (what the packages print as they load goes to its stderr). Nothing here initialises a JAX backend or starts a thread, which is what makes the fork safe (tests/test_forkserver.py).
+exception prints its traceback and exits 1). After the fork this process answers {"pid": ...} on its stdout, and {"returncode": ...}
+once the copy has ended (what the packages print as they load goes to its stderr). Nothing here initialises a JAX backend or starts
+a thread, which is what makes the fork safe (tests/test_forkserver.py).
 
 conftest.run_python is the other end; PASTA_TESTS_FORK=0 runs every script in a fresh interpreter instead.
 """
