@@ -19,6 +19,9 @@ import tyro
 
 import common
 
+# JAX's persistent compilation cache: a resumed run finds its SAC step compiled (the same executable, so the same numbers); unless the user set it
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "pasta", "jax"))
+
 
 @dataclass
 class Args:

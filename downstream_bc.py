@@ -32,6 +32,9 @@ import common
 # torch and JAX share the device here (the policy and the Brax rollouts): JAX must not preallocate 75% of a GPU at its first operation
 # (JAX's "GPU memory allocation"); set before anything imports jax, unless the user set it
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# JAX's persistent compilation cache: the next run finds Brax's evaluation compiled (about a minute of XLA on one core per run; the same
+# executable, so the same numbers); unless the user set it
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "pasta", "jax"))
 
 
 @dataclass

@@ -269,14 +269,16 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["downstream_bc", "downstream_td3bc"])
-def test_jax_is_told_not_to_preallocate_before_it_is_imported(name):
-    """torch and JAX share one GPU in these scripts: the variable is set by the time the script's module is loaded, before jax is, unless set."""
+def test_jax_is_told_not_to_preallocate_and_where_to_cache_before_it_is_imported(name):
+    """torch and JAX share one GPU in these scripts: the variable is set by the time the script's module is loaded, before jax is, unless set;
+    so is JAX's persistent compilation cache (~/.cache/pasta/jax)."""
     import subprocess
     import sys
 
     check = (f"import os, sys; sys.path.insert(0, {ROOT!r}); import {name}; assert 'jax' not in sys.modules; "
-             "print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'])")
-    env = {k: v for k, v in os.environ.items() if k != "XLA_PYTHON_CLIENT_PREALLOCATE"}
-    assert subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True).stdout.strip() == "false"
-    user = subprocess.run([sys.executable, "-c", check], env=env | {"XLA_PYTHON_CLIENT_PREALLOCATE": "true"}, capture_output=True, text=True)
-    assert user.stdout.strip() == "true", user.stderr[-2000:]
+             "print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'], os.environ['JAX_COMPILATION_CACHE_DIR'])")
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_PYTHON_CLIENT_PREALLOCATE", "JAX_COMPILATION_CACHE_DIR")} | {"HOME": "/home/u"}
+    assert subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True).stdout.strip() == "false /home/u/.cache/pasta/jax"
+    user = subprocess.run([sys.executable, "-c", check], env=env | {"XLA_PYTHON_CLIENT_PREALLOCATE": "true", "JAX_COMPILATION_CACHE_DIR": "/c"},
+                          capture_output=True, text=True)
+    assert user.stdout.strip() == "true /c", user.stderr[-2000:]  # the compilation cache too: set by then, unless set
