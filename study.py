@@ -440,8 +440,10 @@ def plan(args: Args):
 
     def downstream(name, script_name, domain, exp, finetune, baseline, budget, key, needs, also=None):
         """`also`: another budget whose finished run holds this step's (the study's 3-seed run holds the curve's seed 1)."""
-        make = lambda flags: [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp,  # noqa: E731
-                              "--runs-dir", runs_dir, "--finetune", finetune, "--baseline", baseline, *flags] + (["--checkpoint", checkpoints[key]] if key else [])
+        def make(flags):
+            return [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
+                    "--finetune", finetune, "--baseline", baseline, *flags] + (["--checkpoint", checkpoints[key]] if key else [])
+
         cmd = make(budget)
         run, note = match_run(runs_dir, exp, cmd, ignore={"checkpoint"} if baseline == "scratch" else ())  # scratch reads only the architecture
         if run is None and also and (other := match_run(runs_dir, "", make(also))[0]) and downstream_step(other, make(also))[1] == "done":
