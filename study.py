@@ -151,7 +151,7 @@ BUDGETS = {
                                          str(BC_STEPS // 30), "--save-model"],  # the MLP's recipe at the transformers' steps and batch
                  "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16"],
                  "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
-             "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; its first flat budget is the study's (study_epochs)
+             "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; the study's: study_epochs
              "curve-bc": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--val-interval", str(BC_STEPS // 30),
                           "--val-samples", "512", "--save-model", *BC_RECIPE],  # "bc trained", seed 1
              "bc-budget": ["--num-steps", str(2 * BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--no-sensor-failure",

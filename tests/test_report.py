@@ -383,8 +383,10 @@ def test_sensor_protocols_keep_each_policy_and_budget_apart(tmp_path):
     part = lambda kind: [r for r in rows if next((k for p, k in report.KINDS.items() if r["exp_name"].startswith(p)), "study") == kind]  # noqa: E731
     md = report.sensor_protocol_table(part("study"), part("control"), part("sensor"), 200, 0)
     lines = {line.split("|")[2].strip(): [c.strip() for c in line.split("|")[3:6]] for line in md.splitlines() if line.startswith("| hopper |")}
-    mean_of = lambda scores: report.cell(report.estimate(np.array([[scores[("sensor_failure", f"sensor_{i}", s)] for i in sorted(range(11), key=str)]  # noqa: E731
-                                                                    for s in (1, 2, 3)]), "mean", 200, 0))
+    def mean_of(scores):  # the cell of a run's 11 sensor failures x 3 seeds, in the report's column order (by name: the bootstrap draws by column)
+        variants = sorted(f"sensor_{i}" for i in range(11))
+        return report.cell(report.estimate(np.array([[scores[("sensor_failure", v, s)] for v in variants] for s in (1, 2, 3)]), "mean", 200, 0))
+
     assert lines["mlp, 20000 x 256"] == [mean_of(runs["study-bc-mlp"]), mean_of(runs["study-sensor-mean-bc-mlp"]), "—"]
     assert lines["mlp, 6000 x 64"] == [mean_of(runs["study-bc-mlp-equal-budget"]), mean_of(runs["study-sensor-mean-bc-mlp-equal-budget"]), "—"]
     assert lines["c-bert full, 6000 x 64"][0] == mean_of(bert) and lines["c-bert full, 6000 x 64"][1] == "—" and lines["c-bert full, 6000 x 64"][2] != "—"

@@ -38,8 +38,9 @@ def test_dry_run_lists_and_skips(tmp_path):
                       tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
     steps = study.plan(args)
     names = [st.name for st in steps]
-    # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 4 and 8 epochs (16, the largest the curve runs until 8
-    # and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 13 downstream runs (the demo scale runs no transformer TD3-BC), the MLP at the transformers' budget, the
+    # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 4 and 8 epochs (16, the largest the curve runs
+    # until 8 and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 13 downstream runs (the demo scale runs no
+    # transformer TD3-BC), the MLP at the transformers' budget, the
     # curve's two BC runs, the report; the longer C-GPT and C-BERT runs (2500 steps at demo scale) and a zero-shot of each kept checkpoint;
     # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the five fine-tuning recipes
     assert len(steps) == 9 + 9 + 13 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 5 and names[-1] == "report"
