@@ -138,7 +138,8 @@ MLP_LAYERS = {"hopper": 3, "halfcheetah": 3, "walker2d": 2, "ant": 3}  # domain 
 BC_STEPS = 6000  # the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000); bc-budget checks them against twice as many
 
 BUDGETS = {
-    "demo": {"pretrain": ["--epochs", "4"], "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
+    "demo": {"pretrain": ["--epochs", "4"],  # --epochs: replaced by the budget curve's verdict (study_epochs) wherever a scale has a curve
+             "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
              "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
                  "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000", "--save-model"],
                  "bc probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16", "--val-interval", "1000",
@@ -346,12 +347,11 @@ def curve_budgets(args: Args, b: dict) -> list:
     return full[:3] + (full[3:4] if len(full) > 3 and curve_flat(args, full[1], full[2]) is False else [])
 
 
-def study_epochs(args: Args, b: dict) -> str:
+def study_epochs(args: Args, b: dict, budgets: list) -> str:
     """The pre-training epochs of the study, every objective's: the scale's --epochs, or where the scale has a budget curve, the curve's
     first flat budget (the first whose doubling is flat: `curve_flat`), else its last. Until the curve says so, the largest budget it runs:
     the study's runs are planned at that budget and need not wait (demo, 2026-12-17: 4 and 8 are not flat, so 32 until 16 is measured
-    against it; should 16 prove flat, the study's budget becomes 16 and its 32-epoch runs a point of the curve)."""
-    budgets = curve_budgets(args, b)
+    against it; should 16 prove flat, the study's budget becomes 16 and its 32-epoch runs a point of the curve). `budgets`: `curve_budgets`."""
     if not budgets:
         return b["pretrain"][b["pretrain"].index("--epochs") + 1]
     for e1, e2 in zip(budgets, budgets[1:]):
@@ -418,7 +418,8 @@ def plan(args: Args):
     a run in `--runs-dir` was made by its command (`match_run`), whatever that run's name."""
     args = with_folders(args)
     b = BUDGETS[args.scale]
-    runs_dir, epochs_study = args.runs_dir, study_epochs(args, b)
+    budgets = curve_budgets(args, b)  # each point's verdict reads the runs: asked once per plan
+    runs_dir, epochs_study = args.runs_dir, study_epochs(args, b, budgets)
     domains = list(DOMAINS) if args.domains == "all" else [d for d in args.domains.split(",") if d]
     detail = set(args.detail_domains.split(","))
     objectives = list(PRETRAIN) if args.objectives == "all" else [o for o in args.objectives.split(",") if o]
@@ -458,7 +459,7 @@ def plan(args: Args):
             pretrain(obj, d, matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study, f"pretrain {obj} on {d}", "pretrain" in tasks)
     curve = []  # the pre-training budget curve: C-BERT at each budget (the study's own budget is its run above), the last only if not flat before it
     if "pretrain-budget" in tasks and "c-bert" in PRETRAIN:
-        curve = [e for e in curve_budgets(args, b) if str(e) != epochs_study]
+        curve = [e for e in budgets if str(e) != epochs_study]
     for epochs in curve:
         pretrain("c-bert", "all", epochs, f"pretrain c-bert budget {epochs} epochs")
     total, every = b["budget"]
