@@ -88,7 +88,10 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert sensor["sensor mean hopper: c-bert (all, full)"].state == "blocked" and "not in this checkout" in sensor["sensor mean hopper: c-bert (all, full)"].note
     assert "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor  # no MASK token per sensor there
     full = next(r for r in runs.iterdir() if r.name.startswith("hopper__any-name"))
-    (full / "policy_seed1.pt").write_bytes(b"x")
+    (full / "policy_seed1.pt").write_bytes(b"x")  # one seed's policy of three: --load-model would refuse, so still blocked
+    assert {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"].state == "blocked"
+    for k in (2, 3):
+        (full / f"policy_seed{k}.pt").write_bytes(b"x")
     step = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"]
     assert step.state == "todo" and step.command[-5:] == ["--load-model", str(full), "--sensor-value", "mask", "--no-dynamics-change"]
     last = cmds["downstream_bc hopper: c-bert (all, last-layer)"]
