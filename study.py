@@ -528,14 +528,14 @@ def plan(args: Args):
                 del cmd[cmd.index("--resume"): cmd.index("--resume") + 2]
             modality = any(PRETRAIN.get(o) and pretraining_scripts(os.path.dirname(os.path.abspath(__file__)))[o][1] == "modality"
                            for o in PRETRAIN if f": {o} (" in st.name)
+            first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
+            seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
+            policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
             for value in ("mean", "mask"):
                 if value == "mask" and (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp"):
                     continue  # no MASK token for one sensor there: refused by the script
                 exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
                 base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
-                first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
-                seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
-                policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
                 if st.state != "done" or not policies:
                     note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; rerun that step)")
                     steps.append(Step(f"{st.name.replace('downstream_bc ', 'sensor ' + value + ' ', 1)}", base, "blocked" if st.state == "done" else "todo",
