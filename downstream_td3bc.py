@@ -90,6 +90,9 @@ class Args:
     """rollouts per seed and evaluation setting (paper: 256)"""
     episode_length: int = 1000
     """evaluation horizon (paper: 1000)"""
+    env_chunk: int = 64
+    """MJX evaluation envs stepped at a time inside the one compiled step (0: all at once): the same dynamics, about half the time on the
+    CPU at 256 envs; the positional backend always steps all at once (no faster in chunks)"""
     sensor_failure: bool = True
     """also evaluate with each of the observation coordinates 0..num_sensors-1 failed (reading --sensor-value)"""
     sensor_value: str = "zero"
@@ -162,6 +165,8 @@ def check_args(args: Args):
     for name in ("seeds", "num_steps", "batch_size", "num_eval_envs", "episode_length", "save_interval"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.env_chunk < 0:
+        raise SystemExit(f"error: --env-chunk must be 0 (all envs at once) or positive, got {args.env_chunk}")
 
 
 def load_checkpoint(path: str, device: str = "cpu"):
@@ -215,21 +220,39 @@ def sensor_mask(sensors, obs_dim):
     return keep
 
 
-def make_eval_env(spec, backend: str, gravity_scales, episode_length: int):
-    """Jitted reset and step of len(gravity_scales) Brax envs, env i with gravity x gravity_scales[i]."""
+def make_eval_env(spec, backend: str, gravity_scales, episode_length: int, chunk: int = 0):
+    """Jitted reset and step of len(gravity_scales) Brax envs, env i with gravity x gravity_scales[i], stepped `chunk` envs at a time
+    inside the one compiled step (0: all at once). Each env's dynamics are the same either way; MJX on the CPU costs less per env in
+    small batches (benchmarks/RESULTS.md, "Evaluation rollouts")."""
     import jax
+    import jax.numpy as jnp
     from brax import envs
-    from brax.envs.wrappers.training import DomainRandomizationVmapWrapper, EpisodeWrapper
+    from brax.envs.base import Wrapper
+    from brax.envs.wrappers.training import EpisodeWrapper
 
     base = envs.get_environment(spec.brax_env, backend=backend)
-    g0 = base.sys.gravity
+    sys0, E = base.sys, len(gravity_scales)
+    C = chunk if 0 < chunk < E else E
+    n = -(-E // C)  # chunks; the last one filled up with copies of the last env, whose results are dropped
+    gravity = sys0.gravity * jnp.asarray(gravity_scales, dtype=sys0.gravity.dtype)[:, None]  # (E, 3)
+    split = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n * C - E, 0)]).reshape(n, C, *x.shape[1:])  # noqa: E731
 
-    def with_gravity(sys):  # sys.gravity for generalized/positional/spring, sys.opt.gravity for mjx
-        g = g0 * jax.numpy.asarray(gravity_scales, dtype=g0.dtype)[:, None]  # (E, 3)
-        axes = jax.tree.map(lambda _: None, sys).tree_replace({"opt.gravity": 0}).replace(gravity=0)
-        return sys.tree_replace({"opt.gravity": g}).replace(gravity=g), axes
+    def each(fn, *xs):  # fn(an env's gravity, its inputs) on every env: vmap within a chunk, lax.map over the chunks
+        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(split, (gravity, *xs)))
+        return jax.tree.map(lambda x: x.reshape(n * C, *x.shape[2:])[:E], out)
 
-    env = EpisodeWrapper(DomainRandomizationVmapWrapper(base, with_gravity), episode_length, 1)  # Brax's order: the time limit runs
+    def at(g):  # the env under gravity g, as Brax's DomainRandomizationVmapWrapper sets it (sys.opt.gravity: mjx; sys.gravity: the rest)
+        base.unwrapped.sys = sys0.tree_replace({"opt.gravity": g}).replace(gravity=g)
+        return base
+
+    class Gravities(Wrapper):
+        def reset(self, rng):
+            return each(lambda g, r: at(g).reset(r), rng)
+
+        def step(self, state, action):
+            return each(lambda g, s, a: at(g).step(s, a), state, action)
+
+    env = EpisodeWrapper(Gravities(base), episode_length, 1)  # Brax's order: the time limit runs outside the per-env dynamics
     # step returns a few fields weakly typed where reset's are not, so the second step would trace and compile the step again
     strong = lambda state: jax.tree.map(lambda x: x.astype(x.dtype), state)  # noqa: E731 - the same values, typed as reset types them
     return jax.jit(env.reset), jax.jit(lambda state, action: strong(env.step(state, action)))
@@ -474,7 +497,7 @@ if __name__ == "__main__":
             config = json.load(f)
         now, default = json.loads(json.dumps(asdict(args))), json.loads(json.dumps(asdict(Args())))
         # an option the run's config lacks came after it: the run had its default (a new option defaults to the old behaviour)
-        if differ := [k for k in now if k not in ("resume", "wandb_mode") and config["args"].get(k, default[k]) != now[k]]:
+        if differ := [k for k in now if k not in ("resume", "wandb_mode", "env_chunk") and config["args"].get(k, default[k]) != now[k]]:
             raise SystemExit(f"error: --resume {run_dir}: this command differs from that run's in {', '.join('--' + k.replace('_', '-') for k in differ)}")
         wandb_id = config["wandb_id"]
     video_env = None
@@ -495,7 +518,9 @@ if __name__ == "__main__":
     # one batched environment for every evaluation setting: per-env gravity, per-env zeroed sensor
     settings = evaluation_settings(args)
     N, S = args.num_eval_envs, len(settings)
-    env_reset, env_step = make_eval_env(spec, meta.get("backend", "positional"), np.repeat([g for _, _, g, _ in settings], N), args.episode_length)
+    backend = meta.get("backend", "positional")  # the dynamics the data was collected with
+    env_reset, env_step = make_eval_env(spec, backend, np.repeat([g for _, _, g, _ in settings], N), args.episode_length,
+                                        args.env_chunk if backend == "mjx" else 0)
     keep = sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim).to(device)
 
     scores, curves, own = [], {}, {}  # curves[seed]: [step, training loss, held-out action MSE]; own[seed]: that MSE with the policy's own past actions

@@ -202,7 +202,8 @@ def find_run(runs_dir: str, exp_name: str, prefix: str = "*"):
     return found[-1] if found else None
 
 
-IGNORED = {"exp_name", "runs_dir", "resume", "wandb_mode", "wandb_project", "wandb_entity", "compile", "cache_gb", "save_interval"}  # change no result
+IGNORED = {"exp_name", "runs_dir", "resume", "wandb_mode", "wandb_project", "wandb_entity", "compile", "cache_gb", "save_interval",
+           "env_chunk"}  # change no result (env_chunk: the rollouts' float rounding only)
 
 
 @functools.lru_cache(maxsize=None)

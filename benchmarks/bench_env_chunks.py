@@ -1,11 +1,11 @@
 """The evaluation environment's step, all envs at once against a few at a time, in one process.
 
-Bare: `downstream_bc.make_eval_env`, the study's batched step (16 settings x --num-eval-envs envs, per-env gravity, one
-`vmap` over every env). Chunked: the same envs and gravities, stepped --chunk at a time inside one compiled step
-(`lax.map` over the chunks, `vmap` within one). Both take the same random actions from the same reset; the script prints
-each one's time per step, their ratio, and how far apart their observations are after the timed steps (float rounding
-only: each env's dynamics are the same). A lead for the rollouts (benchmarks/RESULTS.md, "Evaluation rollouts"): on the
-CPU, MJX costs less per env in small batches, the positional backend does not.
+Bare: `downstream_bc.make_eval_env(..., chunk=0)`, the study's batched step (16 settings x --num-eval-envs envs, per-env
+gravity, one `vmap` over every env). Chunked: the same envs and gravities, stepped --chunk at a time inside one compiled step
+(`lax.map` over the chunks, `vmap` within one; the scripts' `--env-chunk`, 64 by default). Both take the same random
+actions from the same reset; the script prints each one's time per step, their ratio, and how far apart their observations
+are after the timed steps (float rounding only: each env's dynamics are the same). On the CPU, MJX costs less per env in small batches, the positional backend does
+not (benchmarks/RESULTS.md, "Evaluation rollouts").
 
     python benchmarks/bench_env_chunks.py --domain hopper --backend mjx --chunk 64
 """
@@ -31,44 +31,12 @@ cli = p.parse_args()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from brax import envs  # noqa: E402
-from brax.envs.base import Wrapper  # noqa: E402
-from brax.envs.wrappers.training import EpisodeWrapper  # noqa: E402
-
-
-class ChunkedGravity(Wrapper):
-    """Env i with gravity x gravity_scales[i], like Brax's DomainRandomizationVmapWrapper, the envs stepped `chunk` at a time."""
-
-    def __init__(self, env, gravity_scales, chunk: int):
-        super().__init__(env)
-        g0 = env.sys.gravity
-        self.g, self.chunk = g0 * jnp.asarray(gravity_scales, dtype=g0.dtype)[:, None], chunk
-
-    def _each(self, fn, *xs):
-        E = self.g.shape[0]
-        split = lambda t: jax.tree.map(lambda x: x.reshape(E // self.chunk, self.chunk, *x.shape[1:]), t)  # noqa: E731
-        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), (split(self.g), *map(split, xs)))
-        return jax.tree.map(lambda x: x.reshape(E, *x.shape[2:]), out)
-
-    def _with(self, g):
-        self.env.unwrapped.sys = self.env.sys.tree_replace({"opt.gravity": g}).replace(gravity=g)
-
-    def reset(self, rng):
-        return self._each(lambda g, r: (self._with(g), self.env.reset(r))[1], rng)
-
-    def step(self, state, action):
-        return self._each(lambda g, s, a: (self._with(g), self.env.step(s, a))[1], state, action)
-
 
 spec = common.DOMAINS[cli.domain]
 E = 16 * cli.num_eval_envs
-if E % cli.chunk:
-    raise SystemExit(f"error: --chunk {cli.chunk} does not divide the {E} envs")
 gravities = np.repeat([1.0] * 12 + [0.1, 0.25, 4.0, 10.0], cli.num_eval_envs)
 bare = D.make_eval_env(spec, cli.backend, gravities, 1000)
-env = EpisodeWrapper(ChunkedGravity(envs.get_environment(spec.brax_env, backend=cli.backend), gravities, cli.chunk), 1000, 1)
-strong = lambda state: jax.tree.map(lambda x: x.astype(x.dtype), state)  # noqa: E731 - as make_eval_env: one compile of the step
-chunked = jax.jit(env.reset), jax.jit(lambda state, action: strong(env.step(state, action)))
+chunked = D.make_eval_env(spec, cli.backend, gravities, 1000, cli.chunk)
 keys = jax.random.split(jax.random.PRNGKey(0), E)
 actions = [jax.random.uniform(jax.random.PRNGKey(i), (E, spec.act_dim), minval=-1, maxval=1) for i in range(cli.steps + 2)]
 final, ms = {}, {}
