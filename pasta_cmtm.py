@@ -74,7 +74,7 @@ class Args:
     """gradient norm clip"""
     batch_size: int = 64
     """windows per step, across all processes (paper: 4096)"""
-    epochs: float = 2.0
+    epochs: float = 1.0
     """passes over the training tokens (paper: 3)"""
     steps: int = 0
     """optimizer steps of the run, instead of --epochs (0: as many as --epochs make)"""

@@ -227,7 +227,7 @@ def test_kept_checkpoints_and_a_budget_in_steps(synthetic_data, tmp_path):
                       "--keep-checkpoints", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
-    assert json.load(open(run_dir / "config.json"))["total_steps"] == 25  # --steps overrides --epochs (2 by default)
+    assert json.load(open(run_dir / "config.json"))["total_steps"] == 25  # --steps overrides --epochs (1 by default)
     kept = sorted(int(p.stem.split("_")[1]) for p in run_dir.glob("checkpoint_*.pt"))
     assert kept == [10, 20, 25]
     assert all(torch.load(run_dir / f"checkpoint_{s}.pt", weights_only=False)["step"] == s for s in kept)
