@@ -97,6 +97,9 @@ class Args:
     on C-BERT's architecture with random weights)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
+    rerun_for_policies: bool = False
+    """run again each finished BC step whose saved policies (policy_seed<k>.pt) are not in this checkout, so that its sensor steps can
+    load them: a new run of the same command, which replaces the old one in the report once it is done"""
     launcher: str = "local"
     """local (one step after another in this process) or submitit (one job per step, dependencies respected)"""
 
@@ -537,8 +540,12 @@ def plan(args: Args):
                     continue  # no MASK token for one sensor there: refused by the script
                 exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
                 base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
+                if st.state == "done" and not policies and args.rerun_for_policies and value == "mean":  # the BC step again, a new run
+                    i = steps.index(st)
+                    st = steps[i] = st._replace(state="todo", run=None, note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none")
                 if st.state != "done" or not policies:
-                    note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; rerun that step)")
+                    note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; "
+                                                                                "python study.py --rerun-for-policies runs that step again)")
                     steps.append(Step(f"{st.name.replace('downstream_bc ', 'sensor ' + value + ' ', 1)}", base, "blocked" if st.state == "done" else "todo",
                                       [st.name], "downstream", None, note if st.state == "done" else ""))
                     continue

@@ -87,6 +87,11 @@ def test_dry_run_lists_and_skips(tmp_path):
     sensor = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}  # the saved policies, under other sensor values
     assert sensor["sensor mean hopper: c-bert (all, full)"].state == "blocked" and "not in this checkout" in sensor["sensor mean hopper: c-bert (all, full)"].note
     assert "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor  # no MASK token per sensor there
+    again = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True))}  # a new run for its policies
+    bc = again["downstream_bc hopper: c-bert (all, full)"]
+    assert sensor["downstream_bc hopper: c-bert (all, full)"].state == "done" and bc.state == "todo" and bc.run is None and "--resume" not in bc.command
+    assert again["sensor mean hopper: c-bert (all, full)"].state == again["sensor mask hopper: c-bert (all, full)"].state == "todo"
+    assert again["sensor mean hopper: c-bert (all, full)"].needs == [bc.name] and "--rerun-for-policies" in sensor["sensor mean hopper: c-bert (all, full)"].note
     full = next(r for r in runs.iterdir() if r.name.startswith("hopper__any-name"))
     (full / "policy_seed1.pt").write_bytes(b"x")  # one seed's policy of three: --load-model would refuse, so still blocked
     assert {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"].state == "blocked"
