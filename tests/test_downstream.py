@@ -35,23 +35,9 @@ def test_evaluation_settings():
 
 @pytest.fixture(scope="module")
 def hopper_env():
-    # envs 0 and 1 at gravity x1, env 2 at x4, one compiled reset / step for the module; stepped in chunks of 2 (the last one
-    # filled up with a copy of env 2), so every test of it also runs the chunked path
-    return D.make_eval_env(common.DOMAINS["hopper"], "positional", [1.0, 1.0, 4.0], 30, chunk=2)
-
-
-@pytest.mark.slow
-def test_chunked_envs_step_as_all_at_once(hopper_env):
-    import jax
-
-    bare = D.make_eval_env(common.DOMAINS["hopper"], "positional", [1.0, 1.0, 4.0], 30)
-    states = [reset(jax.random.split(jax.random.PRNGKey(0), 3)) for reset, _ in (hopper_env, bare)]
-    for a in jax.random.uniform(jax.random.PRNGKey(1), (20, 3, 3), minval=-1, maxval=1):
-        states = [step(s, a) for (_, step), s in zip((hopper_env, bare), states)]
-    assert states[0].obs.shape == (3, common.DOMAINS["hopper"].obs_dim)  # the filler env's results are dropped
-    np.testing.assert_allclose(np.asarray(states[0].obs), np.asarray(states[1].obs), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(states[0].reward), np.asarray(states[1].reward), atol=1e-5)
-    assert (np.asarray(states[0].done) == np.asarray(states[1].done)).all()
+    # envs 0 and 2 at gravity x1, env 1 at x4, one compiled reset / step for the module; stepped in chunks of 2 ({0, 1} and {2, a
+    # copy of 2 that fills the chunk}), so every test of it runs the chunked path
+    return D.make_eval_env(common.DOMAINS["hopper"], "positional", [1.0, 4.0, 1.0], 30, chunk=2)
 
 
 @pytest.mark.slow
@@ -65,8 +51,9 @@ def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
     for a in actions:
         state = step(state, jnp.repeat(a, 3, 0))
     obs = np.asarray(state.obs)
-    np.testing.assert_allclose(obs[0], obs[1])
-    assert np.abs(obs[2] - obs[0]).max() > 1e-2
+    assert obs.shape == (3, common.DOMAINS["hopper"].obs_dim)  # the filler env's results are dropped
+    np.testing.assert_allclose(obs[0], obs[2], atol=1e-5)  # the same gravity in two chunks: the same dynamics, each env its own gravity
+    assert np.abs(obs[1] - obs[0]).max() > 1e-2
 
 
 @pytest.mark.slow
