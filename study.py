@@ -535,14 +535,14 @@ def plan(args: Args):
             first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
             seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
             policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
+            if st.state == "done" and not policies and args.rerun_for_policies:  # the BC step again, a new run
+                i = steps.index(st)
+                st = steps[i] = st._replace(state="todo", run=None, note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none")
             for value in ("mean", "mask"):
                 if value == "mask" and (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp"):
                     continue  # no MASK token for one sensor there: refused by the script
                 exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
                 base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
-                if st.state == "done" and not policies and args.rerun_for_policies and value == "mean":  # the BC step again, a new run
-                    i = steps.index(st)
-                    st = steps[i] = st._replace(state="todo", run=None, note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none")
                 if st.state != "done" or not policies:
                     note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; "
                                                                                 "python study.py --rerun-for-policies runs that step again)")
