@@ -266,7 +266,11 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int, chunk
     env = EpisodeWrapper(Gravities(base), episode_length, 1)  # Brax's order: the time limit runs outside the per-env dynamics
     # step returns a few fields weakly typed where reset's are not, so the second step would trace and compile the step again
     strong = lambda state: jax.tree.map(lambda x: x.astype(x.dtype), state)  # noqa: E731 - the same values, typed as reset types them
-    return jax.jit(env.reset), jax.jit(lambda state, action: strong(env.step(state, action)))
+    reset, step = jax.jit(env.reset), jax.jit(lambda state, action: strong(env.step(state, action)))
+    # the inputs committed to the device: JAX compiles a step once per placement, and a fresh jnp array (uncommitted), DLPack's
+    # (committed) and a state that either made would otherwise compile the step up to three times
+    put = lambda x: jax.device_put(x, jax.devices()[0])  # noqa: E731
+    return lambda rng: reset(put(rng)), lambda state, action: step(state, put(action))
 
 
 @torch.no_grad()

@@ -70,6 +70,23 @@ def test_the_time_limit_runs_in_the_evaluation_env(hopper_env):
     assert alive.any() and (np.asarray(state.info["truncation"])[alive] == 1).all() and (np.asarray(state.done)[alive] == 1).all()
 
 
+@pytest.mark.slow
+def test_the_step_compiles_once_however_its_inputs_were_made(hopper_env, caplog):
+    """A fresh jnp action (uncommitted to a device), a DLPack one from torch (committed: what rollout passes) and the states either
+    made run the one compiled step; unplaced, they compiled it three times (about 45 s each here)."""
+    import logging
+
+    import jax
+    import jax.numpy as jnp
+
+    reset, step = hopper_env
+    state = step(reset(jax.random.split(jax.random.PRNGKey(0), 3)), jnp.zeros((3, 3)))  # compiled here if no test before did
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        state = step(state, jax.dlpack.from_dlpack(torch.zeros(3, 3)))
+        state = step(step(reset(jnp.stack([jax.random.PRNGKey(1)] * 3)), jax.dlpack.from_dlpack(torch.zeros(3, 3))), jnp.ones((3, 3)))
+    assert not [r.getMessage()[:80] for r in caplog.records if "Compiling jit(<lambda>)" in r.getMessage() or "Compiling jit(reset)" in r.getMessage()]
+
+
 class Recorder(nn.Module):
     """A policy that plays fixed pseudo-random actions and keeps every window it is shown, with the envs they are of
     (`envs`: set by the test's `windows`, which sees the history rows the rollout windows)."""
