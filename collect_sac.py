@@ -493,9 +493,12 @@ if __name__ == "__main__":
         if args.capture_video:  # the best agent's deterministic policy, one episode from a fixed start
             best = int(np.argmax(expert_per_agent))
             single = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, backend=backend)
-            reset_one, step_one = jax.jit(single.reset), jax.jit(single.step)
+            # the step's state typed as reset types it (Brax's step returns some fields weakly typed), so that the second step runs the first one's compile
+            reset_one, step_one = jax.jit(single.reset), jax.jit(lambda s, a: jax.tree.map(lambda x: x.astype(x.dtype), single.step(s, a)))
             act_one = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]))
-            params, state, trajectory, ret = jax.tree.map(lambda x: x[best], learner["actor"]), reset_one(jax.random.PRNGKey(args.seed + 20_000)), [], 0.0
+            # the start key committed to the device, as the actor's parameters are: else the step compiles twice (uncommitted, then committed states)
+            start = jax.device_put(jax.random.PRNGKey(args.seed + 20_000), jax.devices()[0])
+            params, state, trajectory, ret = jax.tree.map(lambda x: x[best], learner["actor"]), reset_one(start), [], 0.0
             while len(trajectory) < args.episode_length:
                 trajectory.append((np.asarray(state.pipeline_state.q), np.asarray(state.pipeline_state.qd)))
                 state = step_one(state, act_one(params, state.obs))
