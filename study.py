@@ -49,7 +49,8 @@ def pretraining_scripts(folder: str) -> dict:
     return {o: found[o] for o in sorted(found, key=lambda o: (rank.get(o, len(rank)), o))}
 
 
-PRETRAIN = {objective: name for objective, (name, _) in pretraining_scripts(os.path.dirname(os.path.abspath(__file__))).items()}
+SCRIPTS = pretraining_scripts(os.path.dirname(os.path.abspath(__file__)))  # read once, when the study starts
+PRETRAIN = {objective: name for objective, (name, _) in SCRIPTS.items()}
 
 
 @dataclass
@@ -530,8 +531,7 @@ def plan(args: Args):
             cmd = [c for c in st.command]
             if "--resume" in cmd:
                 del cmd[cmd.index("--resume"): cmd.index("--resume") + 2]
-            modality = any(PRETRAIN.get(o) and pretraining_scripts(os.path.dirname(os.path.abspath(__file__)))[o][1] == "modality"
-                           for o in PRETRAIN if f": {o} (" in st.name)
+            modality = any(SCRIPTS[o][1] == "modality" for o in PRETRAIN if f": {o} (" in st.name)
             first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
             seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
             policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
