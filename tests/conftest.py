@@ -3,6 +3,7 @@
 import contextlib
 import json
 import os
+import select
 import shutil
 import signal
 import subprocess
@@ -90,45 +91,91 @@ def synthetic_data(tmp_path_factory):
 _FORK_SERVER = None
 
 
-def run_python(argv, cwd, env, timeout=600):
-    """`python *argv` as subprocess.run(capture_output=True, text=True) runs it, started by tests/forkserver.py, which has torch, JAX and
-    Brax imported already: a fresh interpreter spends 5-8 s of CPU on that in each of the suite's hundred scripts. The script is still a
-    process of its own. PASTA_TESTS_FORK=0: a fresh interpreter each time."""
+def fork_server():
+    """This test process's tests/forkserver.py, started when first needed. Its pipes are unbuffered bytes, so that select() sees every
+    answer it has written and none is read ahead (Started.poll)."""
     global _FORK_SERVER
-    argv, cwd = [str(a) for a in argv], str(cwd)
-    if os.environ.get("PASTA_TESTS_FORK", "1") == "0":
-        return subprocess.run([sys.executable, *argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
-    if _FORK_SERVER is None or _FORK_SERVER.poll() is not None:  # one per test process, started when first needed
+    if _FORK_SERVER is None or _FORK_SERVER.poll() is not None:
         server_env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}  # each script's torch threads are set after the fork
         _FORK_SERVER = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "forkserver.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                        text=True, env=server_env)
+                                        bufsize=0, env=server_env)
         assert json.loads(_FORK_SERVER.stdout.readline()) == {"ready": True}
-    with tempfile.TemporaryDirectory(prefix="pasta-run-") as out:
-        request = {"argv": argv, "cwd": cwd, "env": env, "stdout": os.path.join(out, "stdout"), "stderr": os.path.join(out, "stderr")}
-        _FORK_SERVER.stdin.write(json.dumps(request) + "\n")
-        _FORK_SERVER.stdin.flush()
-        pid = json.loads(_FORK_SERVER.stdout.readline())["pid"]
+    return _FORK_SERVER
+
+
+class Started:
+    """`python *argv` started and not waited for, as subprocess.Popen starts it: `pid`, `poll()`, `send_signal(sig)`, then `wait(timeout)`,
+    which returns what subprocess.run(capture_output=True, text=True) would, or kills the script and raises subprocess.TimeoutExpired past
+    `timeout` seconds. Started by tests/forkserver.py, which has torch, JAX and Brax imported already: a fresh interpreter spends 5-8 s of
+    CPU on that in each of the suite's hundred scripts. The script is still a process of its own. PASTA_TESTS_FORK=0: a fresh
+    interpreter each time. One at a time per test process: the fork server answers for one script before it starts the next."""
+
+    def __init__(self, argv, cwd, env):
+        self.args, self.returncode, self._popen = [sys.executable, *[str(a) for a in argv]], None, None
+        self._out = tempfile.mkdtemp(prefix="pasta-run-")
+        self._files = [os.path.join(self._out, name) for name in ("stdout", "stderr")]
+        for name in self._files:  # there even if the script is killed before it opens them
+            open(name, "w").close()
+        if os.environ.get("PASTA_TESTS_FORK", "1") == "0":
+            with open(self._files[0], "w") as out, open(self._files[1], "w") as err:
+                self._popen = subprocess.Popen(self.args, cwd=str(cwd), env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err)
+            self.pid = self._popen.pid
+            return
+        request = {"argv": self.args[1:], "cwd": str(cwd), "env": env, "stdout": self._files[0], "stderr": self._files[1]}
+        line, server = (json.dumps(request) + "\n").encode(), fork_server()
+        while line:  # an unbuffered pipe may take a long request in parts
+            line = line[server.stdin.write(line) :]
+        self.pid = json.loads(_FORK_SERVER.stdout.readline())["pid"]
+
+    def poll(self):
+        if self.returncode is None:
+            if self._popen is not None:
+                self.returncode = self._popen.poll()
+            elif select.select([_FORK_SERVER.stdout], [], [], 0)[0]:  # the server has answered: the script has ended
+                self.returncode = json.loads(_FORK_SERVER.stdout.readline())["returncode"]
+        return self.returncode
+
+    def send_signal(self, sig):
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
+
+    def wait(self, timeout=600):
         timed_out = threading.Event()
 
-        def kill():
+        def kill():  # (not send_signal: its poll would read the answer that this thread waits for)
             timed_out.set()
             with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+                os.kill(self.pid, signal.SIGKILL)
 
         timer = threading.Timer(timeout, kill)
         timer.start()
-        returncode = json.loads(_FORK_SERVER.stdout.readline())["returncode"]
+        if self._popen is not None:
+            self.returncode = self._popen.wait()
+        elif self.returncode is None:
+            self.returncode = json.loads(_FORK_SERVER.stdout.readline())["returncode"]
         timer.cancel()
-        stdout, stderr = (open(os.path.join(out, name), errors="replace").read() for name in ("stdout", "stderr"))
-    if timed_out.is_set():
-        raise subprocess.TimeoutExpired([sys.executable, *argv], timeout, stdout, stderr)
-    return subprocess.CompletedProcess([sys.executable, *argv], returncode, stdout, stderr)
+        stdout, stderr = (open(name, errors="replace").read() for name in self._files)
+        shutil.rmtree(self._out, ignore_errors=True)
+        if timed_out.is_set():
+            raise subprocess.TimeoutExpired(self.args, timeout, stdout, stderr)
+        return subprocess.CompletedProcess(self.args, self.returncode, stdout, stderr)
+
+
+def run_python(argv, cwd, env, timeout=600):
+    """`python *argv`, waited for: what subprocess.run(capture_output=True, text=True, timeout=timeout) returns (see Started)."""
+    return Started(argv, cwd, env).wait(timeout)
+
+
+def start_script(script, *argv, cwd, env=None):
+    """One of the repository's scripts started (Started), wandb off, one torch thread; env={"NAME": None}: the script runs without NAME."""
+    full_env = {k: v for k, v in dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {})).items() if v is not None}
+    return Started([os.path.join(ROOT, script), *argv], cwd=cwd, env=full_env)
 
 
 def run_script(script, *argv, cwd, env=None, timeout=600):
-    full_env = dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {}))
-    full_env = {k: v for k, v in full_env.items() if v is not None}  # env={"NAME": None}: the script runs without NAME
-    return run_python([os.path.join(ROOT, script), *argv], cwd=cwd, env=full_env, timeout=timeout)
+    """start_script, waited for: a subprocess.CompletedProcess with the script's stdout and stderr."""
+    return start_script(script, *argv, cwd=cwd, env=env).wait(timeout)
 
 
 # ------------------------------------------------------------------------------------ downstream runs

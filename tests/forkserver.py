@@ -24,6 +24,7 @@ import traceback
 PRELOAD = ["numpy", "torch", "torch._dynamo", "torch.nn", "torch.optim", "tyro", "tqdm", "wandb", "jax", "jax.numpy", "flax.linen", "optax", "brax",
            "brax.envs", "brax.io.mjcf", "mujoco", "imageio", "matplotlib", "rliable.library", "rliable.metrics"]
 BASE_PATH = [p for p in sys.path[1:] if p not in os.environ.get("PYTHONPATH", "").split(os.pathsep)]  # the interpreter's own entries
+SERVER_ENV = dict(os.environ)  # the environment JAX read its JAX_* variables from
 
 
 def run(request):
@@ -41,6 +42,11 @@ def run(request):
         import torch
 
         torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    import jax  # the same for JAX's JAX_* variables (JAX_LOG_COMPILES=1 ...): read when it loaded, here applied when they differ
+
+    for name, value in os.environ.items():
+        if name.startswith("JAX_") and SERVER_ENV.get(name) != value and name.lower() in jax.config.values:
+            jax.config.update(name.lower(), value)
     code = 0
     try:
         runpy.run_path(script, run_name="__main__")

@@ -3,7 +3,6 @@
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 
@@ -11,13 +10,15 @@ import numpy as np
 import pytest
 
 from collect_sac import clearly_above, select_latest, split_episodes
-from conftest import run_python
+from conftest import Started, run_python
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_script(*argv, cwd=ROOT):
+def run_script(*argv, cwd=ROOT, log_compiles=False):
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # --capture-video renders through the script's own default (EGL)
+    if log_compiles:  # JAX names each program it compiles on stderr
+        env["JAX_LOG_COMPILES"] = "1"
     return run_python([os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, env=env, timeout=900)
 
 
@@ -51,14 +52,14 @@ def test_clearly_above():
 
 # a tiny run: 2 chunks of 50 iterations x 8 envs (the first on random actions), evaluated after each (positional: the fastest to compile)
 TINY = ["--domains", "hopper", "--backend", "positional", "--num-agents", "2", "--total-timesteps", "800", "--num-envs", "8",
-        "--learning-starts", "400", "--episode-length", "100", "--chunk-steps", "50", "--num-eval-envs", "4", "--buffer-size", "4000",
+        "--learning-starts", "400", "--episode-length", "50", "--chunk-steps", "50", "--num-eval-envs", "4", "--buffer-size", "4000",
         "--eval-interval", "400", "--wandb-mode", "disabled"]
 
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("sac")
-    proc = run_script(*TINY, "--output-dir", str(out), "--save-model", "--capture-video", cwd=str(out))
+    proc = run_script(*TINY, "--output-dir", str(out), "--save-model", "--capture-video", cwd=str(out), log_compiles=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc
 
@@ -76,7 +77,11 @@ def test_the_expert_is_kept_and_rendered(tiny_dataset):
     assert sorted(kernels.values()) == sorted([(2, 11, 256), (2, 256, 256), (2, 256, 3), (2, 256, 3)])  # 2 agents: two hidden layers, mean, log std
     (video,) = (out / "videos").glob("*/hopper_expert.mp4")
     frames = imageio.mimread(str(video))
-    assert 0 < len(frames) <= 100 and frames[0].shape == (240, 320, 3) and f"{len(frames)} steps" in proc.stdout
+    assert 0 < len(frames) <= 50 and frames[0].shape == (240, 320, 3) and f"{len(frames)} steps" in proc.stdout
+    # each program compiled once: training, evaluation, and the video's reset, actor and step (placed and typed as their inputs
+    # come back from the step, which compiled twice before)
+    compiled = [name for name in ("train_chunk", "evaluate", "reset", "<lambda>") for _ in range(proc.stderr.count(f"Compiling jit({name}) "))]
+    assert compiled == ["train_chunk", "evaluate", "reset", "<lambda>", "<lambda>"], compiled
 
 
 @pytest.mark.slow
@@ -100,8 +105,8 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     assert starts[0] == 0 and len(starts) == len(ends) == meta["num_episodes"] == len(d["episode_lengths"])
     np.testing.assert_array_equal(ends + 1, np.append(starts[1:], n))
     np.testing.assert_array_equal(np.diff(np.append(starts, n)), d["episode_lengths"])
-    assert not (d["terminals"] & d["timeouts"]).any() and (d["episode_lengths"] <= 100).all()
-    assert (d["episode_lengths"][d["timeouts"][ends]] == 100).all()  # a timeout is the 100-step time limit
+    assert not (d["terminals"] & d["timeouts"]).any() and (d["episode_lengths"] <= 50).all()
+    assert (d["episode_lengths"][d["timeouts"][ends]] == 50).all()  # a timeout is the 50-step time limit
     np.testing.assert_allclose(np.add.reduceat(d["rewards"], starts), d["episode_returns"], rtol=1e-5)
     # each agent keeps at least keep_fraction of its 800 transitions
     for a in (0, 1):
@@ -125,13 +130,13 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     reference, _ = tiny_dataset
     argv = [sys.executable, os.path.join(ROOT, "collect_sac.py"), *TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "1"]
     ckpt = tmp_path / "checkpoints" / "hopper.npz"
-    proc = subprocess.Popen(argv, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = Started(argv[1:], cwd=tmp_path, env=dict(os.environ))
     deadline = time.time() + 600
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL and ckpt.exists(), proc.stderr.read()[-3000:]
+    killed = proc.wait()
+    assert killed.returncode == -signal.SIGKILL and ckpt.exists(), killed.stderr[-3000:]
     assert not (tmp_path / "hopper.npz").exists()
     with np.load(ckpt) as f:
         info = json.loads(str(f["info"]))

@@ -20,17 +20,14 @@ def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):  # --finetune f
 @pytest.mark.parametrize("script", ["downstream_bc.py", "downstream_td3bc.py"])
 def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthetic_data, tmp_path):
     """Killed (SIGKILL) while its second seed trains, then rerun with --resume: the scores and curves of an uninterrupted run."""
-    import os
     import signal
-    import subprocess
-    import sys
     import time
 
-    from conftest import ROOT
+    from conftest import start_script
 
-    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "200",
+    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "60",
             "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20",
-            "--val-interval", "50", "--val-samples", "64", "--save-interval", "10", "--bootstrap-reps", "50", "--save-model", "--wandb-mode", "disabled"]
+            "--val-interval", "20", "--val-samples", "64", "--save-interval", "5", "--bootstrap-reps", "50", "--save-model", "--wandb-mode", "disabled"]
     whole, whole_dir = run_downstream_dir(script, tmp_path / "whole", argv)
     check_scores(whole)  # the uninterrupted run is also each script's full fine-tuning test
     if script == "downstream_bc.py":
@@ -38,17 +35,16 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     else:
         assert whole["algorithm"] == "td3bc" and whole["critic_input"] == "observation"
     (tmp_path / "killed").mkdir()
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path / "killed", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
+    proc = start_script(script, *argv, cwd=tmp_path / "killed")
     deadline = time.time() + 300
     while not list((tmp_path / "killed").glob("runs/*/training_seed2.pt")) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    assert proc.wait().returncode == -signal.SIGKILL  # killed, not ended
     (run_dir,) = (tmp_path / "killed" / "runs").iterdir()
     assert (run_dir / "seed1.json").exists() and (run_dir / "training_seed2.pt").exists() and not (run_dir / "scores.json").exists()
     if script == "downstream_bc.py":  # (the same code in both)
-        bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "201", cwd=tmp_path / "killed")
+        bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "61", cwd=tmp_path / "killed")
         assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
     config = json.load(open(run_dir / "config.json"))
     del config["args"]["video_settings"]  # as a run written before that option existed: it had the default, and resumes
