@@ -71,7 +71,7 @@ def write_synthetic_dataset(folder, domain, episodes=6, length=60, seed=0):
     ends[length - 1 :: length] = True
     meta = {"domain": domain, "expert_return": 100.0, "random_return": 0.0, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names),
             "num_transitions": n, "num_episodes": episodes, "dataset_mean_return": float(length), "seeds": [1], "steps_per_agent": n,
-            "backend": "positional", "wall_time_s": 60.0, "zero_action_return": 20.0,
+            "backend": "spring", "wall_time_s": 60.0, "zero_action_return": 20.0,
             "learning_curve": [[n // 2, [10.0, 20.0, 0.0], [5.0, 60.0, 3.0]], [n, [90.0, 20.0, 0.0], [60.0, 60.0, 3.0]]]}
     np.savez(os.path.join(folder, f"{domain}.npz"), metadata=np.array(json.dumps(meta)), observations=np.array(obs, np.float32),
              actions=np.array(act, np.float32), rewards=np.ones(n, np.float32), terminals=np.zeros(n, bool), timeouts=ends,

@@ -17,6 +17,7 @@ import importlib
 import json
 import os
 import runpy
+import signal
 import sys
 import threading
 import traceback
@@ -35,6 +36,8 @@ def run(request):
     for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, request["stdout"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
                             (2, request["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)):
         os.dup2(os.open(path, flags, 0o644), fd)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C raises KeyboardInterrupt, as in a python started from a shell, even
+    # where the tests run with SIGINT ignored (nohup ... &), which the server inherited
     script = request["argv"][0]
     sys.argv = list(request["argv"])
     sys.path[:] = [os.path.dirname(os.path.abspath(script))] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p] + BASE_PATH

@@ -50,8 +50,8 @@ def test_clearly_above():
     assert clearly_above(150, [0, -100]) and not clearly_above(90, [0, -100])  # halfcheetah: 100 above a reference near 0
 
 
-# a tiny run: 2 chunks of 50 iterations x 8 envs (the first on random actions), evaluated after each (positional: the fastest to compile)
-TINY = ["--domains", "hopper", "--backend", "positional", "--num-agents", "2", "--total-timesteps", "800", "--num-envs", "8",
+# a tiny run: 2 chunks of 50 iterations x 8 envs (the first on random actions), evaluated after each (spring: the cheapest Brax backend to trace and compile)
+TINY = ["--domains", "hopper", "--backend", "spring", "--num-agents", "2", "--total-timesteps", "800", "--num-envs", "8",
         "--learning-starts", "400", "--episode-length", "50", "--chunk-steps", "50", "--num-eval-envs", "4", "--buffer-size", "4000",
         "--eval-interval", "400", "--wandb-mode", "disabled"]
 
@@ -92,7 +92,7 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     for key in ("brax_version", "backend", "sac", "seeds", "steps_per_agent", "wall_time_s", "command", "obs_names", "act_names",
                 "expert_return", "random_return", "zero_action_return", "learning_curve", "num_transitions", "num_episodes", "dataset_mean_return"):
         assert key in meta, key
-    assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 800 and meta["backend"] == "positional"
+    assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 800 and meta["backend"] == "spring"
     assert len(meta["obs_names"]) == 11 and len(meta["act_names"]) == 3
     n = len(d["rewards"])
     assert n == meta["num_transitions"] and d["observations"].shape == (n, 11) and d["actions"].shape == (n, 3)

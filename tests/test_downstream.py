@@ -37,7 +37,7 @@ def test_evaluation_settings():
 def hopper_env():
     # envs 0 and 2 at gravity x1, env 1 at x4, one compiled reset / step for the module; stepped in chunks of 2 ({0, 1} and {2, a
     # copy of 2 that fills the chunk}), so every test of it runs the chunked path
-    return D.make_eval_env(common.DOMAINS["hopper"], "positional", [1.0, 4.0, 1.0], 30, chunk=2)
+    return D.make_eval_env(common.DOMAINS["hopper"], "spring", [1.0, 4.0, 1.0], 30, chunk=2)
 
 
 @pytest.mark.slow
@@ -279,7 +279,7 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
 
     total, trajectories = D.rollout(policy, reset, step, keep, 5, 30, spec, tok, windows, "cpu", record=(0, 2))
     assert set(trajectories) == {0, 2} and 0 < len(trajectories[0]) <= len(policy.seen)
-    env = envs.get_environment("hopper", backend="positional")
+    env = envs.get_environment("hopper", backend="spring")
     frames = D.render_video(env.sys.mj_model, trajectories[0], str(tmp_path / "v" / "standard_seed1.mp4"), fps=1 / env.dt)
     assert frames.shape == (len(trajectories[0]), 240, 320, 3) and frames.dtype == np.uint8
     assert len({f.tobytes() for f in frames}) > len(frames) // 2  # the picture changes as the hopper moves

@@ -16,7 +16,7 @@ import pasta_cbert
 import pasta_cgpt
 import pasta_cmtm
 import pasta_csmart
-from conftest import ROOT, run_script, write_synthetic_dataset
+from conftest import ROOT, run_script, start_script, write_synthetic_dataset
 
 SCRIPTS = ["pasta_cgpt.py", "pasta_cbert.py", "pasta_cmtm.py", "pasta_csmart.py"]
 TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2"]
@@ -268,15 +268,13 @@ def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path)
     assert run_script("pasta_cbert.py", *argv, cwd=whole).returncode == 0
     cut = tmp_path / "cut"
     cut.mkdir()
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "pasta_cbert.py"), *argv], cwd=cut, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"),
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # Ctrl-C works even if pytest runs with it ignored (nohup ... &)
+    proc = start_script("pasta_cbert.py", *argv, cwd=cut)  # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
         time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130 and "interrupted at step" in out, err[-3000:]
+    stopped_run = proc.wait(timeout=300)
+    assert stopped_run.returncode == 130 and "interrupted at step" in stopped_run.stdout, stopped_run.stderr[-3000:]
     (run_dir,) = (cut / "runs").iterdir()
     stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"]
     assert 0 < stopped < json.load(open(run_dir / "config.json"))["total_steps"]

@@ -151,7 +151,7 @@ def test_zeroshot_table_averages_domains_and_skips_single_domain_models():
 def test_dataset_report(synthetic_data, tmp_path):
     md = report.dataset_report(str(synthetic_data), str(tmp_path))
     lines = md.splitlines()
-    assert len(lines) == 2 + 4 and lines[2] == "| halfcheetah | 360 | 6 (0) | 60 | 60 | 100 | 20 | 0 | 1 x 360 | positional | 1 min |"
+    assert len(lines) == 2 + 4 and lines[2] == "| halfcheetah | 360 | 6 (0) | 60 | 60 | 100 | 20 | 0 | 1 x 360 | spring | 1 min |"
     assert (tmp_path / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
 
 
