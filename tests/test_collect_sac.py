@@ -3,7 +3,6 @@
 import json
 import os
 import signal
-import sys
 import time
 
 import numpy as np
@@ -128,9 +127,9 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
 def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path):
     """Kill a run right after its first checkpoint; the same command continues it to the uninterrupted run's very result."""
     reference, _ = tiny_dataset
-    argv = [sys.executable, os.path.join(ROOT, "collect_sac.py"), *TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "1"]
+    argv = [os.path.join(ROOT, "collect_sac.py"), *TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "1"]
     ckpt = tmp_path / "checkpoints" / "hopper.npz"
-    proc = Started(argv[1:], cwd=tmp_path, env=dict(os.environ))
+    proc = Started(argv, cwd=tmp_path, env=dict(os.environ))
     deadline = time.time() + 600
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
@@ -142,9 +141,9 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
         info = json.loads(str(f["info"]))
     assert 50 <= info["it"] < 100 and all(c[0] <= info["it"] * 8 for c in info["curve"])  # stopped after a chunk, before the end
     # resuming with other settings is refused in one line
-    other = run_python([*argv[1:-2], "--num-envs", "4"], cwd=tmp_path, env=dict(os.environ))
+    other = run_python([*argv[:-2], "--num-envs", "4"], cwd=tmp_path, env=dict(os.environ))
     assert other.returncode != 0 and "was written with other settings (--num-envs 8)" in other.stderr and "Traceback" not in other.stderr
-    done = run_python(argv[1:], cwd=tmp_path, env=dict(os.environ), timeout=900)
+    done = run_python(argv, cwd=tmp_path, env=dict(os.environ), timeout=900)
     assert done.returncode == 0 and f"resuming from {ckpt} at {info['it'] * 8:,} steps" in done.stdout, done.stderr[-3000:]
     a, b = np.load(reference / "hopper.npz"), np.load(tmp_path / "hopper.npz")
     meta_a, meta_b = json.loads(str(a["metadata"])), json.loads(str(b["metadata"]))
