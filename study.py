@@ -640,6 +640,10 @@ if __name__ == "__main__":
               + (f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}" if args.dry_run and needs and state != "done" else ""))
     if args.dry_run:
         sys.exit(0)
+    # glibc: keep freed memory for the next training step instead of handing it back and faulting it in again (the page
+    # faults cost 2-5% of a CPU pre-training step; benchmarks/RESULTS.md, "Freed memory kept"); every step inherits it
+    os.environ.setdefault("MALLOC_MMAP_MAX_", "0")
+    os.environ.setdefault("MALLOC_TRIM_THRESHOLD_", str(2**34))
     if args.launcher == "submitit":
         import study_submitit
 
