@@ -266,14 +266,17 @@ def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path)
     whole = tmp_path / "whole"
     whole.mkdir()
     assert run_script("pasta_cbert.py", *argv, cwd=whole).returncode == 0
-    cut = tmp_path / "cut"
-    cut.mkdir()
-    proc = start_script("pasta_cbert.py", *argv, cwd=cut)  # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGINT)
-    stopped_run = proc.wait(timeout=300)
+    for attempt in range(3):  # on a loaded machine the run (about 2 s after its first metrics) can end before the Ctrl-C lands: try again
+        cut = tmp_path / f"cut{attempt}"
+        cut.mkdir()
+        proc = start_script("pasta_cbert.py", *argv, cwd=cut)  # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        stopped_run = proc.wait(timeout=300)
+        if stopped_run.returncode != 0:
+            break
     assert stopped_run.returncode == 130 and "interrupted at step" in stopped_run.stdout, stopped_run.stderr[-3000:]
     (run_dir,) = (cut / "runs").iterdir()
     stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)["step"]
