@@ -766,20 +766,23 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
     # which failed sensor hurts which policy: the score per sensor, domain by domain
     sensor = select(rows, task="sensor_failure", algorithm="bc")
     if panels := [(d, g) for d in DOMAINS if (g := groups_of(select(sensor, domain=d)))]:
-        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 1, 0.45 * max(len(g) for _, g in panels) + 2.2), squeeze=False)
-        for ax, (domain, groups) in zip(axes[0], panels):
-            labels = sorted(groups)
-            from common import DOMAINS as SPECS
+        from common import DOMAINS as SPECS  # the sensors' names
 
+        # one row per policy in every panel (blank where a domain lacks it), one colour scale (0 to 1, higher values capped, each printed)
+        labels = sorted({lab for _, groups in panels for lab in groups})
+        fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels) + 2.5, 0.4 * len(labels) + 2.2), squeeze=False, sharey=True)
+        for ax, (domain, groups) in zip(axes[0], panels):
             names = SPECS[domain].obs_names
             sensors = sorted({int(r["variant"].split("_")[1]) for r in select(sensor, domain=domain)})
-            grid = np.array([[np.mean([r["score"] for r in groups[lab] if r["variant"] == f"sensor_{i}"] or [np.nan]) for i in sensors] for lab in labels])
-            im = ax.imshow(grid, vmin=0, vmax=max(1.0, np.nanmax(grid)), cmap="viridis", aspect="auto")
+            grid = np.array([[np.mean([r["score"] for r in groups.get(lab, []) if r["variant"] == f"sensor_{i}"] or [np.nan]) for i in sensors]
+                             for lab in labels])
+            im = ax.imshow(np.clip(grid, 0, 1), vmin=0, vmax=1, cmap="viridis", aspect="auto")
             ax.set_xticks(range(len(sensors)), [names[i] for i in sensors], rotation=90, fontsize=6)
             ax.set_yticks(range(len(labels)), labels, fontsize=7), ax.set_title(domain)
             for (i, j), v in np.ndenumerate(grid):
-                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=5, color="w" if v < 0.5 else "k")
-        fig.colorbar(im, ax=axes[0].tolist(), fraction=0.02, label="expert-normalised score (mean over seeds)")
+                if np.isfinite(v):
+                    ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=5, color="w" if v < 0.5 else "k")
+        fig.colorbar(im, ax=axes[0].tolist(), fraction=0.02, label="expert-normalised score, mean over seeds (capped at 1)")
         fig.suptitle("Sensor failure: the score with each sensor failed (reading 0)")
         fig.savefig(os.path.join(out, "sensor_heatmap.png"), dpi=100, bbox_inches="tight"), plt.close(fig)
         written.append("sensor_heatmap.png")
