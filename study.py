@@ -535,24 +535,24 @@ def plan(args: Args):
             first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
             seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
             policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
-            if st.state == "done" and not policies and args.rerun_for_policies:  # the BC step again, a new run
-                i = steps.index(st)
-                st = steps[i] = st._replace(state="todo", run=None, note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none")
-            for value in ("mean", "mask"):
-                if value == "mask" and (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp"):
-                    continue  # no MASK token for one sensor there: refused by the script
+            values = [v for v in ("mean", "mask") if v == "mean" or not (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp")]
+            evals = []  # (step name, command without its run, full command, matched run, note, state) per value; MASK: component-level tokens only
+            for value in values:
                 exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
                 base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
-                if st.state != "done" or not policies:
-                    note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; "
-                                                                                "python study.py --rerun-for-policies runs that step again)")
-                    steps.append(Step(f"{st.name.replace('downstream_bc ', 'sensor ' + value + ' ', 1)}", base, "blocked" if st.state == "done" else "todo",
-                                      [st.name], "downstream", None, note if st.state == "done" else ""))
+                full = [*base, "--load-model", str(st.run), "--sensor-value", value, "--no-dynamics-change"]
+                run, note = match_run(runs_dir, exp, full) if st.state == "done" else (None, "")
+                evals.append((st.name.replace("downstream_bc ", f"sensor {value} ", 1), base, *downstream_step(run, full), run, note))
+            if st.state == "done" and not policies and args.rerun_for_policies and any(e[3] != "done" for e in evals):  # the BC step again, a new run
+                i = steps.index(st)
+                st = steps[i] = st._replace(state="todo", run=None, note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none")
+            for name, base, full, state, run, note in evals:
+                if st.state == "done" and (policies or state == "done"):  # a finished evaluation counts even where the policies it read are gone
+                    steps.append(Step(name, full, state, [st.name], "downstream", run, note))
                     continue
-                full = [*base, "--load-model", st.run, "--sensor-value", value, "--no-dynamics-change"]
-                run, note = match_run(runs_dir, exp, full)
-                full, state = downstream_step(run, full)
-                steps.append(Step(f"{st.name.replace('downstream_bc ', 'sensor ' + value + ' ', 1)}", full, state, [st.name], "downstream", run, note))
+                note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; "
+                                                                            "python study.py --rerun-for-policies runs that step again)")
+                steps.append(Step(name, base, "blocked" if st.state == "done" else "todo", [st.name], "downstream", None, note if st.state == "done" else ""))
     curve_step = lambda st: " budget " in st.name and st.name.split(":")[0].endswith(" epochs")  # noqa: E731 - the curve's own budgets
     done_runs = [st.run for st in steps if st.state == "done" and st.run and not curve_step(st)]
     curve_runs = [st.run for st in steps if st.state == "done" and st.run and curve_step(st)]

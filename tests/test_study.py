@@ -4,6 +4,7 @@ submitit launcher (its local executor) runs steps side by side in dependency ord
 import glob
 import json
 import os
+import shutil
 
 import pytest
 
@@ -99,6 +100,23 @@ def test_dry_run_lists_and_skips(tmp_path):
         (full / f"policy_seed{k}.pt").write_bytes(b"x")
     step = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"]
     assert step.state == "todo" and step.command[-5:] == ["--load-model", str(full), "--sensor-value", "mask", "--no-dynamics-change"]
+    here = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}
+    evaluated = [fake_run(runs, f"hopper__study-sensor-{v}-x__c-bert-full__1__{130 + i}", here[f"sensor {v} hopper: c-bert (all, full)"].command,
+                          **{"scores.json": "{}"}) for i, v in enumerate(("mean", "mask"))]  # both evaluated while the policies were here
+    for k in (1, 2, 3):
+        (full / f"policy_seed{k}.pt").unlink()  # then gone (weights are not committed): the finished evaluations still count
+    for rerun in (False, True):  # and --rerun-for-policies leaves the BC step alone, since no evaluation of it waits for its policies
+        gone = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=rerun))}
+        assert [gone[f"sensor {v} hopper: c-bert (all, full)"].run for v in ("mean", "mask")] == [str(e) for e in evaluated]
+        assert {gone[f"sensor {v} hopper: c-bert (all, full)"].state for v in ("mean", "mask")} == {"done"}
+        assert gone["downstream_bc hopper: c-bert (all, full)"].state == "done"
+    (evaluated[1] / "scores.json").unlink()  # MASK's evaluation cut off: it waits for the policies again, and a rerun trains them again
+    gone = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}
+    assert gone["sensor mean hopper: c-bert (all, full)"].state == "done" and gone["sensor mask hopper: c-bert (all, full)"].state == "blocked"
+    again = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True))}
+    assert again["downstream_bc hopper: c-bert (all, full)"].state == "todo" and again["sensor mask hopper: c-bert (all, full)"].state == "todo"
+    for e in evaluated:
+        shutil.rmtree(e)
     last = cmds["downstream_bc hopper: c-bert (all, last-layer)"]
     fake_run(runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"})  # one seed of three done
     budget_run = fake_pretrain(runs, cmds["pretrain c-bert budget"], 2500, 2500, stamp=128)
