@@ -536,7 +536,7 @@ def plan(args: Args):
             seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
             policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
             values = [v for v in ("mean", "mask") if v == "mean" or not (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp")]
-            evals = []  # (step name, command without its run, full command, matched run, note, state) per value; MASK: component-level tokens only
+            evals = []  # (step name, command without its run, full command, state, matched run, note) per value; MASK: component-level tokens only
             for value in values:
                 exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
                 base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
