@@ -612,6 +612,23 @@ def zeroshot_table(zeroshot):
     return "\n".join(lines) + "\n"
 
 
+AGGREGATE = {"component level (C-BERT full)": dict(method="pretrained", objective="c-bert", finetune="full", multi_domain=True),
+             "modality level (MTM full)": dict(method="pretrained", objective="mtm", finetune="full", multi_domain=True),
+             "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")}  # the aggregate's policies; Table 1's: all but scratch
+
+
+def aggregate_rows(rows):
+    """({policy: its rows}, [policies left out]): the aggregate compares policies on the same settings (domain, algorithm, task,
+    variant) only, those that Table 1's three policies have all run; a policy that lacks some of them (no pre-training runs on
+    hopper alone) is left out rather than set against policies scored on more domains."""
+    setting = lambda r: (r["domain"], r["algorithm"], r["task"], r["variant"])  # noqa: E731
+    found = {k: rs for k, want in AGGREGATE.items() if (rs := select(rows, **want))}
+    core = [{setting(r) for r in found[k]} for k in AGGREGATE if k in found and k != "no pre-training"]
+    common = set.intersection(*core) if core else set()
+    kept = {k: [r for r in rs if setting(r) in common] for k, rs in found.items() if common <= {setting(r) for r in rs}}
+    return kept, [k for k in found if k not in kept]
+
+
 def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), points=(), diagnostics=None):
     """Figures 2a, 2b, 3a, 3b (the reference policies as black lines), the held-out BC curves and the
     downstream budget curves (`budget_rows`), the pre-training budget curve (`points`, `diagnostics`: `curve_points`, `embedding_diagnostics`),
@@ -786,24 +803,24 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         fig.suptitle("Sensor failure: the score with each sensor failed (reading 0)")
         fig.savefig(os.path.join(out, "sensor_heatmap.png"), dpi=100, bbox_inches="tight"), plt.close(fig)
         written.append("sensor_heatmap.png")
-    # Figure 2a-style aggregate over every domain and task: IQM per policy, and the performance profiles of every run
-    kinds = {"component level (C-BERT full)": dict(method="pretrained", objective="c-bert", finetune="full", multi_domain=True),
-             "modality level (MTM full)": dict(method="pretrained", objective="mtm", finetune="full", multi_domain=True),
-             "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")}
-    mats = {k: m for k, want in kinds.items() if (m := score_matrix(select(rows, **want))) is not None}
-    if len({r["domain"] for r in rows if r["method"] == "pretrained"}) > 1 and mats:
+    # Figure 2a-style aggregate over the domains and tasks every policy shown has run: IQM per policy, and the performance profiles of every run
+    kept, left_out = aggregate_rows(rows)
+    mats = {k: m for k, rs in kept.items() if (m := score_matrix(rs)) is not None}
+    shared = sorted({r["domain"] for rs in kept.values() for r in rs})
+    if len(shared) > 1 and mats:
         fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.6))
         est = {k: estimate(m, "iqm", reps, seed) for k, m in mats.items()}
         names = list(est)
         left.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T, color=[f"C{i}" for i in range(len(names))])
-        left.set_xlabel("IQM of expert-normalised score (95% stratified bootstrap CI)"), left.set_title("Every domain and task", fontsize=9)
+        left.set_xlabel("IQM of expert-normalised score (95% stratified bootstrap CI)"), left.set_title("Every domain and task they share", fontsize=9)
         np.random.seed(seed)
         profiles, cis = rly.create_performance_profile(mats, taus, reps=reps)
         for i, k in enumerate(mats):
             right.plot(taus, profiles[k], color=f"C{i}", label=k)
             right.fill_between(taus, cis[k][0], cis[k][1], color=f"C{i}", alpha=0.15)
         right.set_xlabel("expert-normalised score τ"), right.set_ylabel("fraction of runs with score > τ"), right.legend(fontsize=7)
-        fig.suptitle(f"Aggregate over {', '.join(sorted({r['domain'] for r in rows}))}"), fig.tight_layout()
+        fig.suptitle(f"Aggregate over {', '.join(shared)}" + (f" (left out, run on fewer settings: {', '.join(left_out)})" if left_out else ""),
+                     fontsize=10), fig.tight_layout()
         fig.savefig(os.path.join(out, "aggregate.png"), dpi=100), plt.close(fig)
         written.append("aggregate.png")
     # the fine-tuning recipes: held-out error against steps, mean over seeds

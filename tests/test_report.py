@@ -299,6 +299,24 @@ def test_animation_tiles_labelled_videos_and_holds_an_ended_episode(tmp_path):
     assert bad.returncode != 0 and "LABEL=VIDEO pairs of existing files" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_the_aggregate_compares_policies_on_the_settings_they_share():
+    """C-BERT on hopper alone and MTM and the MLP on hopper and ant: the aggregate holds hopper's BC settings only (not ant's, nor the
+    MLP's TD3-BC); no pre-training, run on hopper, stays in. Once C-BERT has ant too, ant counts, and no pre-training is left out."""
+    def rows(method, domains, algorithms=("bc",), **kw):
+        return [dict(method=method, objective=kw.get("objective"), finetune=kw.get("finetune"), multi_domain=kw.get("multi_domain"), domain=d,
+                     algorithm=a, task=t, variant=v, seed=s, score=0.5) for d in domains for a in algorithms
+                for t, v in (("standard", "standard"), ("sensor_failure", "sensor_0")) for s in (1, 2, 3)]
+    bert = dict(objective="c-bert", finetune="full", multi_domain=True)
+    base = rows("pretrained", ["hopper", "ant"], objective="mtm", finetune="full", multi_domain=True) + rows("mlp", ["hopper", "ant"], ("bc", "td3bc"))
+    base += rows("scratch", ["hopper"]) + rows("pretrained", ["hopper", "ant"], finetune="probe", objective="c-bert", multi_domain=True)
+    kept, left_out = report.aggregate_rows(base + rows("pretrained", ["hopper"], **bert))
+    assert sorted(kept) == ["component level (C-BERT full)", "modality level (MTM full)", "no pre-training", "raw MLP"] and left_out == []
+    assert all({(r["domain"], r["algorithm"]) for r in rs} == {("hopper", "bc")} and len(rs) == 6 for rs in kept.values())
+    kept, left_out = report.aggregate_rows(base + rows("pretrained", ["hopper", "ant"], **bert))
+    assert left_out == ["no pre-training"] and all({r["domain"] for r in rs} == {"hopper", "ant"} for rs in kept.values())
+    assert {r["algorithm"] for r in kept["raw MLP"]} == {"bc"} and report.aggregate_rows([]) == ({}, [])
+
+
 @pytest.mark.slow
 def test_every_domain_fills_its_table1_cells_and_the_heatmap_and_aggregate_are_drawn(tmp_path):
     """Synthetic runs on all four domains: each domain's Table 1 cells hold its own runs, the MLP's tuning and control runs stay out of them,
