@@ -623,7 +623,7 @@ def aggregate_rows(rows):
     hopper alone) is left out rather than set against policies scored on more domains."""
     setting = lambda r: (r["domain"], r["algorithm"], r["task"], r["variant"])  # noqa: E731
     found = {k: rs for k, want in AGGREGATE.items() if (rs := select(rows, **want))}
-    core = [{setting(r) for r in found[k]} for k in AGGREGATE if k in found and k != "no pre-training"]
+    core = [{setting(r) for r in rs} for k, rs in found.items() if AGGREGATE[k]["method"] != "scratch"]  # Table 1's three
     common = set.intersection(*core) if core else set()
     kept = {k: [r for r in rs if setting(r) in common] for k, rs in found.items() if common <= {setting(r) for r in rs}}
     return kept, [k for k in found if k not in kept]
