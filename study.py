@@ -380,17 +380,42 @@ def final_val_loss(run):
     return lines[-1]["val/loss"] if lines else None
 
 
-def bc_held_out(runs_dir: str, checkpoint: str, domain: str):
-    """Seed 1's final held-out action error of fully fine-tuned BC on `checkpoint` at the study's BC steps, from any run (None: not yet)."""
-    for path in sorted(glob.glob(os.path.join(runs_dir, "*", "scores.json"))):
-        run = json.load(open(path))
-        a = run.get("args", {})
+def bc_held_out(runs_dir: str, checkpoint: str, domain: str, num_steps: int = BC_STEPS):
+    """Seed 1's final held-out action error of fully fine-tuned BC on `checkpoint` at `num_steps` (the study's BC steps unless given), from any
+    run that trained it: a finished run's scores.json or an unfinished one's seed1.json (None: not yet)."""
+    for path in sorted(glob.glob(os.path.join(runs_dir, "*", "config.json"))):
+        run = os.path.dirname(path)
+        found = [p for p in (os.path.join(run, "scores.json"), os.path.join(run, "seed1.json")) if os.path.exists(p)]
+        if not found:
+            continue
+        record = json.load(open(found[0]))
+        a = record.get("args") or json.load(open(path)).get("args", {})
         if (a.get("checkpoint") and same(checkpoint, a["checkpoint"]) and a.get("finetune") == "full" and a.get("baseline") == "none"
-                and run.get("domain") == domain and a.get("num_steps") == BC_STEPS):
-            errors = [s["held_out_mse"] for s in run["scores"] if s["seed"] == 1 and s.get("held_out_mse") is not None]
+                and a.get("domain", record.get("domain")) == domain and a.get("num_steps") == num_steps and not a.get("load_model")):
+            errors = [s["held_out_mse"] for s in record["scores"] if s["seed"] == 1 and s.get("held_out_mse") is not None]
             if errors:
                 return errors[0]
     return None
+
+
+def bc_doubled(args: Args, b: dict, domain: str, checkpoint) -> bool:
+    """Does `domain`'s transformer BC take the bc-budget check's steps (twice the study's): C-BERT full, seed 1, on the study's checkpoint, ends
+    with a held-out error at least 5% below the study's run at its own steps? False until both are measured, so the study's steps stand until
+    the check says otherwise (issue 40: each domain's budget is checked as hopper's was)."""
+    if not checkpoint or not b.get("bc-budget") or not b["downstream"].get("bc trained"):
+        return False
+    steps = lambda flags: int(flags[flags.index("--num-steps") + 1])  # noqa: E731
+    short, long = (bc_held_out(args.runs_dir, checkpoint, domain, steps(f)) for f in (b["downstream"]["bc trained"], b["bc-budget"]))
+    return None not in (short, long) and long <= 0.95 * short
+
+
+def doubled(trained: list, check: list) -> list:
+    """The study's transformer BC flags `trained` with the bc-budget check's --num-steps and --val-interval: a doubled domain's budget."""
+    out = list(trained)
+    for name in ("--num-steps", "--val-interval"):
+        if name in check and name in out:
+            out[out.index(name) + 1] = check[check.index(name) + 1]
+    return out
 
 
 def curve_flat(args: Args, e1, e2):
@@ -486,6 +511,7 @@ def plan(args: Args):
         elif "zeroshot" in tasks:
             zeroshot((obj, dom, epochs), f"study-zeroshot-{obj}-{dom}-{tag(epochs)}", f"zero-shot {obj} ({dom})", [f"pretrain {obj} on {dom}"])
     for d in domains:
+        double = bc_doubled(args, b, d, checkpoints.get(("c-bert", "all", epochs_study)))  # this domain's transformers train twice the steps
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
         jobs += [("downstream_bc.py", "c-bert", d, "full", "none"), ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
@@ -497,6 +523,8 @@ def plan(args: Args):
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
             budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
+            if task == "bc" and budget and budget is b["downstream"].get("bc trained") and double:
+                budget = doubled(budget, b["bc-budget"])  # this domain's bc-budget check asked for twice the steps
             if budget and name == "downstream_bc.py" and baseline == "mlp" and d in MLP_LAYERS:
                 budget = [*budget, "--mlp-layers", str(MLP_LAYERS[d])]
             key = None if baseline == "mlp" else next((k for k in checkpoints if k[:2] == (obj, dom) and (dom != "all" or k[2] == epochs_study)), "missing")
@@ -509,8 +537,9 @@ def plan(args: Args):
             downstream(f"downstream_bc {d}: mlp tuning {layers} x 256", "downstream_bc.py", d, f"study-bc-mlp-tuning-{layers}x256", "full", "mlp",
                        [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers), "--mlp-hidden", "256"], None, [])
         if "bc" in tasks and b["downstream"].get("bc mlp equal budget"):  # the MLP at the transformers' samples: how much of its lead is its budget
+            equal = doubled(b["downstream"]["bc mlp equal budget"], b["bc-budget"]) if double else b["downstream"]["bc mlp equal budget"]
             downstream(f"downstream_bc {d}: mlp at the transformers' budget", "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp",
-                       b["downstream"]["bc mlp equal budget"] + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
+                       equal + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
         for epochs in curve if d == args.detail_domains.split(",")[0] else ():  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
             downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
                        "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"], also=b["downstream"]["bc trained"])

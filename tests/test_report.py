@@ -64,6 +64,17 @@ def test_cells_equal_rliable_on_the_same_arrays(tmp_path):
     assert "Sensor failure: multi-domain 0.690 ± 0.010, single-domain 0.660 ± 0.010, raw obs 0.410 ± 0.020, no pre-training 0.550 ± 0.010" in with_paper
 
 
+def test_table1_says_each_domains_transformer_bc_budget(tmp_path):
+    """A domain whose transformers trained twice the steps (study.py's bc-budget verdict) is named with its steps; the raw MLP's are not listed."""
+    rng = np.random.default_rng(3)
+    for name, domain, steps, baseline in (("a", "hopper", 6000, "none"), ("b", "halfcheetah", 12000, "none"), ("c", "halfcheetah", 20000, "mlp")):
+        write_run(tmp_path, name, "bc", domain, baseline=baseline, scores=sensor_scores(rng),
+                  extra={"args": {"exp_name": "study-x", "num_steps": steps, "batch_size": 256 if baseline == "mlp" else 64}})
+    rows, _ = report.load_runs(str(tmp_path))
+    line = next(line for line in section(report.tables(rows, 100, 0), "Table 1") if line.startswith("Behaviour cloning's steps"))
+    assert line.endswith(": halfcheetah 12000 x 64; hopper 6000 x 64.") and "20000" not in line
+
+
 def test_best_of_objectives_and_missing_table2(tmp_path):
     rng = np.random.default_rng(1)
     low = {k: v * 0.5 for k, v in sensor_scores(rng).items()}

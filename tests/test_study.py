@@ -402,6 +402,40 @@ def test_the_curve_goes_on_to_32_epochs_and_its_first_flat_budget_is_the_studys(
     assert study.plan(args)[[st.name for st in study.plan(args)].index("pretrain c-bert on all")].run == str(sixteen)
 
 
+def test_a_domain_whose_budget_check_says_double_trains_its_transformers_twice_the_steps(tmp_path):
+    """Issue 40: C-BERT full, seed 1, at twice the BC steps ends 5% or more below the study's run (seed 1 of it, unfinished, counts): that
+    domain's transformer BC runs, and the MLP at the transformers' budget, take the doubled steps; another domain keeps the study's. Under 5%: not."""
+    runs = tmp_path / "runs"
+    args = study.Args(runs_dir=str(runs), domains="hopper,halfcheetah", tasks="pretrain,bc,bc-budget,sensor-protocol")
+    first = commands(args)
+    steps = lambda plan, name: flag(plan[name], "--num-steps")  # noqa: E731
+    assert steps(first, "downstream_bc halfcheetah: c-bert (all, full)") == str(study.BC_STEPS)  # nothing measured: the study's steps
+
+    def seed1(name, held_out, stamp, finished):  # a run of that step whose seed 1 is measured
+        cmd = first[name]
+        record = {"scores": [{"seed": 1, "task": "standard", "held_out_mse": held_out}]}
+        files = {"scores.json": json.dumps(record | {"domain": "halfcheetah", "args": study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}})} \
+            if finished else {"seed1.json": json.dumps(record)}
+        return fake_run(runs, f"halfcheetah__x__c-bert-full__1__{stamp}", cmd, config={"args": study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}}, **files)
+
+    seed1("downstream_bc halfcheetah: c-bert (all, full)", 0.100, 1, finished=False)  # seeds 2-3 not run: its seed 1 is enough
+    check = seed1("downstream_bc halfcheetah budget: c-bert (all, full)", 0.096, 2, finished=True)  # -4%: the study's steps stand
+    checkpoint = flag(first["downstream_bc halfcheetah: c-bert (all, full)"], "--checkpoint")
+    assert [study.bc_held_out(str(runs), checkpoint, "halfcheetah", n) for n in (study.BC_STEPS, 2 * study.BC_STEPS)] == [0.100, 0.096]  # both found
+    assert study.bc_held_out(str(runs), checkpoint, "hopper") is None and not study.bc_doubled(args, study.BUDGETS["demo"], "halfcheetah", checkpoint)
+    assert steps(commands(args), "downstream_bc halfcheetah: c-bert (all, full)") == str(study.BC_STEPS)
+    (check / "scores.json").write_text((check / "scores.json").read_text().replace("0.096", "0.094"))  # -6%: twice the steps
+    plan = {st.name: st for st in study.plan(args)}
+    for name in ("downstream_bc halfcheetah: c-bert (all, full)", "downstream_bc halfcheetah: mtm (all, full)",
+                 "downstream_bc halfcheetah: mlp at the transformers' budget", "sensor mean halfcheetah: c-bert (all, full)"):
+        assert flag(plan[name].command, "--num-steps") == str(2 * study.BC_STEPS), name
+        assert flag(plan[name].command, "--val-interval") == str(study.BC_STEPS // 15), name
+    assert plan["downstream_bc halfcheetah: c-bert (all, full)"].state == "todo"  # the 6000-step run is not this step's
+    assert flag(plan["downstream_bc halfcheetah: mlp"].command, "--num-steps") == "20000"  # the MLP at its own budget: unchanged
+    for name in ("downstream_bc hopper: c-bert (all, full)", "downstream_bc hopper: mlp at the transformers' budget", "downstream_bc hopper: scratch"):
+        assert flag(plan[name].command, "--num-steps") == str(study.BC_STEPS), name
+
+
 def test_every_domain_gets_hoppers_table1_steps(tmp_path):
     """Issue 40: halfcheetah, walker2d and ant run hopper's Table 1 policies with hopper's recipe; only --domain and the MLP's tuned depth differ."""
     def strip(cmd):  # the command without the two flags that may differ
