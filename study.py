@@ -290,12 +290,12 @@ def first_difference(run: str, cmd: list, ignore=()):
     return None
 
 
-def match_run(runs_dir: str, exp_name: str, cmd: list, ignore=()):
-    """(run, note): the latest run in `runs_dir` made by the command `cmd` asks for, whatever its name, and '' (or None); when none is
-    but a run of `exp_name` exists, (None, the one line that says why that run is stale)."""
+def match_run(runs_dir: str, exp_name: str, cmd: list, ignore=(), holding=""):
+    """(run, note): the latest run in `runs_dir` made by the command `cmd` asks for, whatever its name (and holding the file `holding`,
+    if given), and '' (or None); when none is but a run of `exp_name` exists, (None, the one line that says why that run is stale)."""
     runs = sorted(glob.glob(os.path.join(runs_dir, "*__*__*")), key=lambda p: (p.rsplit("__", 1)[-1], p))
     for run in reversed(runs):
-        if first_difference(run, cmd, ignore) is None:
+        if (not holding or os.path.exists(os.path.join(run, holding))) and first_difference(run, cmd, ignore) is None:
             return run, ""
     named = find_run(runs_dir, exp_name, cmd[cmd.index("--domain") + 1] if "--domain" in cmd else "*")  # another domain's run is not stale
     return None, (f"stale: {os.path.basename(named)} was made differently ({first_difference(named, cmd, ignore)}); a new run is planned" if named else "")
@@ -331,7 +331,8 @@ class Step(NamedTuple):
     """One step of the study: its `name` (its id: `needs` and the launchers' records refer to it), the command line, its state
     ('done', 'partial', 'todo' or 'always'), the names of the steps it needs done first, its `stage` (pretrain, zeroshot,
     downstream or report: which resources a job of it gets), the run folder made by its command (None before there is one),
-    and a `note` (why a run of its name is not used: stale)."""
+    a `note` (why a run of its name is not used: stale), and `newer`: an unfinished run of the same command, newer than the finished
+    `run` the step is done on (a run again for its policies, which --rerun-for-policies resumes)."""
 
     name: str
     command: list
@@ -340,6 +341,7 @@ class Step(NamedTuple):
     stage: str
     run: str | None = None
     note: str = ""
+    newer: str | None = None
 
 
 def tag(epochs) -> str:
@@ -479,7 +481,11 @@ def plan(args: Args):
         run, note = match_run(runs_dir, exp, cmd, ignore={"checkpoint"} if baseline == "scratch" else ())  # scratch reads only the architecture
         if run is None and also and (other := match_run(runs_dir, "", make(also))[0]) and downstream_step(other, make(also))[1] == "done":
             run, note = other, ""
-        cmd, state = downstream_step(run, cmd)
+        plain, (cmd, state) = cmd, downstream_step(run, cmd)
+        if state == "partial" and (finished := match_run(runs_dir, exp, plain, ignore={"checkpoint"} if baseline == "scratch" else (), holding="scores.json")[0]):
+            steps.append(Step(name, plain, "done", needs, "downstream", finished, f"done; {os.path.basename(run)}, a newer run of its command, is unfinished "
+                              "(python study.py --rerun-for-policies resumes it)", newer=run))  # a run again does not hide the finished one
+            return
         steps.append(Step(name, cmd, state, needs, "downstream", run, note))
 
     for obj in objectives:
@@ -574,7 +580,8 @@ def plan(args: Args):
                 evals.append((st.name.replace("downstream_bc ", f"sensor {value} ", 1), base, *downstream_step(run, full), run, note))
             if st.state == "done" and not policies and args.rerun_for_policies and any(e[3] != "done" for e in evals):  # the BC step again, a new run
                 i = steps.index(st)
-                st = steps[i] = st._replace(state="todo", run=None, note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none")
+                st = steps[i] = st._replace(state="partial" if st.newer else "todo", run=st.newer, command=st.command + (["--resume", st.newer] if st.newer else []),
+                                            note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none", newer=None)
             for name, base, full, state, run, note in evals:
                 if st.state == "done" and (policies or state == "done"):  # a finished evaluation counts even where the policies it read are gone
                     steps.append(Step(name, full, state, [st.name], "downstream", run, note))

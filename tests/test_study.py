@@ -137,6 +137,30 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert re.search(r"\n {10}\S*zeroshot_eval.py --checkpoint", gpus.stdout)  # a zero-shot job runs the script itself
 
 
+def test_a_step_run_again_for_its_policies_stays_done_on_its_finished_run_until_the_new_one_finishes(tmp_path):
+    runs = tmp_path / "runs"
+    args, again = study.Args(runs_dir=str(runs), domains="hopper"), study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True)
+    plan = lambda a: {st.name: st for st in study.plan(a)}  # noqa: E731
+    cmd = plan(args)["downstream_bc hopper: mlp"].command
+    first = fake_run(runs, "hopper__study-bc-mlp__mlp__1__100", cmd, **{"scores.json": "{}"})  # finished, its policies not kept
+    assert plan(again)["downstream_bc hopper: mlp"].state == "todo" and plan(again)["downstream_bc hopper: mlp"].run is None
+    newer = fake_run(runs, "hopper__study-bc-mlp__mlp__1__101", cmd, **{"seed1.json": "{}"})  # the run again, cut off after one seed
+    steps = plan(args)  # the finished run still counts: the report reads it, its sensor evaluations wait for policies
+    assert steps["downstream_bc hopper: mlp"].state == "done" and steps["downstream_bc hopper: mlp"].run == str(first)
+    assert "hopper__study-bc-mlp__mlp__1__101, a newer run of its command, is unfinished" in steps["downstream_bc hopper: mlp"].note
+    assert str(first) in steps["report"].command and str(newer) not in steps["report"].command
+    assert steps["sensor mean hopper: mlp"].state == "blocked"
+    steps = plan(again)  # and --rerun-for-policies resumes the run again, not a third one
+    assert steps["downstream_bc hopper: mlp"].state == "partial" and steps["downstream_bc hopper: mlp"].command[-2:] == ["--resume", str(newer)]
+    assert steps["sensor mean hopper: mlp"].state == "todo" and steps["sensor mean hopper: mlp"].needs == ["downstream_bc hopper: mlp"]
+    (newer / "scores.json").write_text("{}")
+    for k in range(1, 21):
+        (newer / f"policy_seed{k}.pt").write_bytes(b"x")
+    steps = plan(args)  # finished with its policies: the step is the new run's, and its evaluations read them
+    assert steps["downstream_bc hopper: mlp"].run == str(newer) and steps["downstream_bc hopper: mlp"].note == ""
+    assert steps["sensor mean hopper: mlp"].state == "todo" and steps["sensor mean hopper: mlp"].command[-5:-3] == ["--load-model", str(newer)]
+
+
 def test_other_scales_count_none_of_the_demo_runs_and_write_elsewhere(tmp_path):
     demo = study.Args(runs_dir=str(tmp_path / "study_runs"), domains="hopper")
     cmds = commands(demo)
