@@ -477,14 +477,14 @@ def plan(args: Args):
             return [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
                     "--finetune", finetune, "--baseline", baseline, *flags] + (["--checkpoint", checkpoints[key]] if key else [])
 
-        cmd = make(budget)
-        run, note = match_run(runs_dir, exp, cmd, ignore={"checkpoint"} if baseline == "scratch" else ())  # scratch reads only the architecture
+        plain, ignore = make(budget), {"checkpoint"} if baseline == "scratch" else ()  # scratch reads only the architecture
+        run, note = match_run(runs_dir, exp, plain, ignore)
         if run is None and also and (other := match_run(runs_dir, "", make(also))[0]) and downstream_step(other, make(also))[1] == "done":
             run, note = other, ""
-        plain, (cmd, state) = cmd, downstream_step(run, cmd)
-        if state == "partial" and (finished := match_run(runs_dir, exp, plain, ignore={"checkpoint"} if baseline == "scratch" else (), holding="scores.json")[0]):
+        cmd, state = downstream_step(run, plain)
+        if state == "partial" and (finished := match_run(runs_dir, exp, plain, ignore, holding="scores.json")[0]):  # a run again does not hide the finished one
             steps.append(Step(name, plain, "done", needs, "downstream", finished, f"done; {os.path.basename(run)}, a newer run of its command, is unfinished "
-                              "(python study.py --rerun-for-policies resumes it)", newer=run))  # a run again does not hide the finished one
+                              "(python study.py --rerun-for-policies resumes it)", newer=run))
             return
         steps.append(Step(name, cmd, state, needs, "downstream", run, note))
 
