@@ -174,8 +174,9 @@ def embedding_diagnostics(checkpoint: str):
 
 
 def curve_points(pre_runs, rows, zeroshot):
-    """The pre-training budget curve: [(epochs, run, steps, final val CE, marginal CE, {AP/FP/IP: MSE}, BC seed 1 {standard score,
-    sensor failure and dynamics change means, held-out MSE})] of the multi-domain C-BERT runs, by epochs."""
+    """The pre-training budget curve: [(epochs, run, steps, final val CE, marginal CE, {AP/FP/IP: MSE}, hopper BC seed 1 {standard score,
+    sensor failure and dynamics change means, held-out MSE})] of the multi-domain C-BERT runs, by epochs. The other domains' BC runs on the
+    same checkpoint are not on the curve."""
     points = []
     for run, config, records in pre_runs:
         if config["objective"] != "c-bert" or config["args"].get("domains") != "all" or config["args"].get("steps"):
@@ -191,7 +192,7 @@ def curve_points(pre_runs, rows, zeroshot):
                     if key.endswith("/modality"):
                         zs.setdefault(key.split("/")[1], []).append(r["model"]["mse_mu_law"]["mean"])
         bc = [r for r in rows if r["checkpoint"] and os.path.abspath(r["checkpoint"]) == os.path.abspath(ckpt) and r["method"] == "pretrained"
-              and r["finetune"] == "full" and r["seed"] == 1 and r["algorithm"] == "bc" and r["sensor_value"] == "zero"]
+              and r["domain"] == "hopper" and r["finetune"] == "full" and r["seed"] == 1 and r["algorithm"] == "bc" and r["sensor_value"] == "zero"]
         bc_out = {k: float(np.mean([r["score"] for r in bc if r["task"] == k])) for k in ("standard", "sensor_failure", "dynamics_change") if any(r["task"] == k for r in bc)}
         held = [r["held_out_mse"] for r in bc if r["task"] == "standard" and r["held_out_mse"] is not None]
         bc_out |= {"held_out_mse": held[0]} if held else {}

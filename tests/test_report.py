@@ -388,9 +388,15 @@ def test_embedding_diagnostics_and_the_budget_curve_on_a_tiny_checkpoint(tmp_pat
         scores = json.load(open(tmp_path / "bc" / f"bc{epochs}" / "scores.json"))
         scores["scores"][0]["held_out_mse"] = 0.1 if epochs == 4 else 0.099
         json.dump(scores, open(tmp_path / "bc" / f"bc{epochs}" / "scores.json", "w"))
+    other = tmp_path / "runs" / "all__study-c-bert-multi-e8__1__2" / "checkpoint.pt"  # another domain's BC on the 8-epoch model: not on the curve
+    write_run(tmp_path / "bc", "a-halfcheetah", "bc", "halfcheetah", scores={("standard", "standard", 1): 0.5}, extra={"args": {
+        "exp_name": "study-bc-c-bert", "checkpoint": str(other)}})
+    scores = json.load(open(tmp_path / "bc" / "a-halfcheetah" / "scores.json"))
+    scores["scores"][0]["held_out_mse"] = 0.03
+    json.dump(scores, open(tmp_path / "bc" / "a-halfcheetah" / "scores.json", "w"))
     rows, _ = report.load_runs(str(tmp_path / "bc"))
     points = report.curve_points(report.pretraining_runs(str(tmp_path / "runs")), rows, [])
-    assert [p[0] for p in points] == [4.0, 8.0] and points[1][6]["held_out_mse"] == 0.099
+    assert [p[0] for p in points] == [4.0, 8.0] and points[1][6] == {"standard": 1.0, "held_out_mse": 0.099}
     md = report.curve_table(points, {})
     assert "| 8 | 80 | 3.950 (5.200) | -1.2% |" in md and md.rstrip().endswith("| yes |")
 
