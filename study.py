@@ -518,6 +518,7 @@ def plan(args: Args):
             zeroshot((obj, dom, epochs), f"study-zeroshot-{obj}-{dom}-{tag(epochs)}", f"zero-shot {obj} ({dom})", [f"pretrain {obj} on {dom}"])
     for d in domains:
         double = bc_doubled(args, b, d, checkpoints.get(("c-bert", "all", epochs_study)))  # this domain's transformers train twice the steps
+        first, wait = len(steps), set()  # wait: this domain's steps whose steps the check decides, C-BERT full's own aside (the check compares with it)
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
         jobs += [("downstream_bc.py", "c-bert", d, "full", "none"), ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
@@ -529,7 +530,8 @@ def plan(args: Args):
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_"):-3]
             budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
-            if task == "bc" and budget and budget is b["downstream"].get("bc trained") and double:
+            checked = task == "bc" and budget and budget is b["downstream"].get("bc trained")
+            if checked and double:
                 budget = doubled(budget, b["bc-budget"])  # this domain's bc-budget check asked for twice the steps
             if budget and name == "downstream_bc.py" and baseline == "mlp" and d in MLP_LAYERS:
                 budget = [*budget, "--mlp-layers", str(MLP_LAYERS[d])]
@@ -537,8 +539,9 @@ def plan(args: Args):
             if task not in tasks or budget is None or key == "missing":
                 continue
             policy = baseline if baseline != "none" else f"{obj}-{dom}-{tag(key[2])}-{ft}"
-            downstream(f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}", name, d, f"study-{task}-{policy}", ft,
-                       baseline, budget, key, [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"])
+            step_name = f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}"
+            wait |= {step_name} if checked and step_name != f"downstream_bc {d}: c-bert (all, full)" else set()
+            downstream(step_name, name, d, f"study-{task}-{policy}", ft, baseline, budget, key, [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"])
         for layers in MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ():  # the MLP's depth, chosen per domain
             downstream(f"downstream_bc {d}: mlp tuning {layers} x 256", "downstream_bc.py", d, f"study-bc-mlp-tuning-{layers}x256", "full", "mlp",
                        [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers), "--mlp-hidden", "256"], None, [])
@@ -546,6 +549,7 @@ def plan(args: Args):
             equal = doubled(b["downstream"]["bc mlp equal budget"], b["bc-budget"]) if double else b["downstream"]["bc mlp equal budget"]
             downstream(f"downstream_bc {d}: mlp at the transformers' budget", "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp",
                        equal + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
+            wait.add(f"downstream_bc {d}: mlp at the transformers' budget")
         for epochs in curve if d == args.detail_domains.split(",")[0] else ():  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
             downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
                        "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"], also=b["downstream"]["bc trained"])
@@ -560,6 +564,9 @@ def plan(args: Args):
             for recipe, extra in recipes.items():
                 downstream(f"downstream_bc {d} recipe: {recipe}", "downstream_bc.py", d, f"study-recipe-{recipe}", "full", "none", [*flags, *extra], key,
                            ["pretrain c-bert on all"])
+        verdict = [n for n in (f"downstream_bc {d} budget: c-bert (all, full)", f"downstream_bc {d}: c-bert (all, full)") if any(st.name == n for st in steps[first:])]
+        if len(verdict) == 2:  # the check's verdict reads both runs: a launcher starts the steps it decides only once it is in
+            steps[first:] = [st._replace(needs=[*st.needs, *verdict]) if st.name in wait else st for st in steps[first:]]
     if "sensor-protocol" in tasks:  # the saved BC policies evaluated with a failed sensor reading its dataset mean, or MASK (component level)
         for st in [st for st in steps if st.stage == "downstream" and st.name.startswith("downstream_bc ") and "--save-model" in st.command
                    and ": " in st.name and " budget" not in st.name.split(":")[0]]:
@@ -629,15 +636,22 @@ def shown(cmd: list) -> str:
 
 
 def run_local(args: Args):
-    """The local launcher: one step after another, the plan made again before each, so steps that appear on
-    the way (those on a pre-training another process finished meanwhile) run too."""
+    """The local launcher: one step after another, the first whose `needs` are done, the plan made again before each, so steps
+    that appear on the way (those on a pre-training another process finished meanwhile) run too. The report runs last, once
+    nothing else can: a step whose need cannot run here (blocked) is named and left."""
     t0, ran = time.time(), set()
     while True:
         steps = plan(args)
+        done = {step.name for step in steps if step.state == "done"}
         todo = [(i, step) for i, step in enumerate(steps, 1) if step.state not in ("done", "blocked") and step.name not in ran]
-        if not todo:
+        ready = [(i, step) for i, step in todo if all(n in done for n in step.needs)]
+        if not ready and (report := [(i, step) for i, step in todo if step.stage == "report"]):
+            if left := [step.name for _, step in todo if step.stage != "report"]:
+                print(f"\nnot run, each waits for a step that cannot run here: {', '.join(left)}", flush=True)
+            ready = report
+        if not ready:
             break
-        i, (name, cmd) = todo[0][0], todo[0][1][:2]
+        i, (name, cmd) = ready[0][0], ready[0][1][:2]
         ran.add(name)
         print(f"\n[{i}/{len(steps)}] {name}  ({(time.time() - t0) / 60:.1f} min into the study)\n$ {shown(cmd)}", flush=True)
         if subprocess.run(cmd).returncode != 0:

@@ -326,6 +326,39 @@ def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_p
     assert ran == ["pretrain", "zero-shot", "report"]
 
 
+def test_the_local_launcher_waits_for_what_a_step_needs_and_runs_the_report_last(monkeypatch, tmp_path):
+    ran = []
+
+    def plan(args):  # in plan order the transformer step comes first, but it needs the check; "stuck" needs a step that cannot run here
+        state = lambda name: "done" if name in ran else "todo"  # noqa: E731
+        return [study.Step("mtm", ["python", "mtm"], state("mtm"), ["check"], "downstream"),
+                study.Step("gone", ["python", "gone"], "blocked", [], "downstream"),
+                study.Step("stuck", ["python", "stuck"], "todo", ["gone"], "downstream"),
+                study.Step("check", ["python", "check"], state("check"), [], "downstream"),
+                study.Step("report", ["python", "report"], "always", ["mtm", "stuck", "check"], "report")]
+
+    monkeypatch.setattr(study, "plan", plan)
+    monkeypatch.setattr(study.subprocess, "run", lambda cmd: ran.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
+    study.run_local(study.Args(runs_dir=str(tmp_path / "runs")))
+    assert ran == ["check", "mtm", "report"]
+
+
+def test_a_domains_checked_steps_need_the_budget_check_and_the_run_it_compares_with(tmp_path):
+    """The check's verdict (issue 40) reads C-BERT full's seed 1 at the study's steps and the check's run at twice them: every step whose steps
+    it decides waits for both, so no launcher trains them at a budget the check then changes."""
+    steps = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper,walker2d", tasks="pretrain,bc,bc-budget"))}
+    for d in ("hopper", "walker2d"):
+        verdict = [f"downstream_bc {d} budget: c-bert (all, full)", f"downstream_bc {d}: c-bert (all, full)"]
+        assert steps[f"downstream_bc {d}: mtm (all, full)"] == ["pretrain mtm on all", *verdict]
+        assert steps[f"downstream_bc {d}: mlp at the transformers' budget"] == verdict
+        assert steps[f"downstream_bc {d}: c-bert (all, full)"] == ["pretrain c-bert on all"] and steps[f"downstream_bc {d}: mlp"] == []
+    assert steps["downstream_bc hopper: scratch"] == ["pretrain c-bert on all", "downstream_bc hopper budget: c-bert (all, full)",
+                                                      "downstream_bc hopper: c-bert (all, full)"]
+    assert steps["downstream_bc hopper: c-bert (all, probe)"] == ["pretrain c-bert on all"]  # the probe keeps its own steps
+    unchecked = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="walker2d", tasks="pretrain,bc"))}
+    assert unchecked["downstream_bc walker2d: mtm (all, full)"] == ["pretrain mtm on all"]  # no check planned: nothing to wait for
+
+
 def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkeypatch, tmp_path):
     calls = []
 
