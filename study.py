@@ -540,7 +540,8 @@ def plan(args: Args):
                 continue
             policy = baseline if baseline != "none" else f"{obj}-{dom}-{tag(key[2])}-{ft}"
             step_name = f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}"
-            wait |= {step_name} if checked and step_name != f"downstream_bc {d}: c-bert (all, full)" else set()
+            if checked and step_name != f"downstream_bc {d}: c-bert (all, full)":
+                wait.add(step_name)
             downstream(step_name, name, d, f"study-{task}-{policy}", ft, baseline, budget, key, [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"])
         for layers in MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ():  # the MLP's depth, chosen per domain
             downstream(f"downstream_bc {d}: mlp tuning {layers} x 256", "downstream_bc.py", d, f"study-bc-mlp-tuning-{layers}x256", "full", "mlp",
