@@ -511,22 +511,23 @@ def budget_table(zeroshot):
 
 
 def bc_budget_curves(budget_rows):
-    """{(domain, policy label): (curve [[step, training loss, held-out MSE]], standard-task score, seed)} of the downstream budget runs
-    (one seed each; of two runs of one policy, the later by path counts)."""
+    """{(domain, policy label): (curve [[step, training loss, held-out MSE]], standard-task score, seed, final held-out MSE or None)} of the
+    downstream budget runs (one seed each; of two runs of one policy, the later by path counts)."""
     out = {}
     for domain in sorted({r["domain"] for r in budget_rows}):
         for label, group in sorted(groups_of([r for r in select(budget_rows, domain=domain, task="standard") if r["curve"]]).items()):
             latest = max(r["run"] for r in group)
             last = [r for r in group if r["run"] == latest]
-            out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])), last[0]["seed"])
+            out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])), last[0]["seed"], last[0]["held_out_mse"])
     return out
 
 
 def half_budget_error(rows, domain, label, seed, steps):
-    """Held-out MSE at the end of the study's BC run of the same policy and seed with half the steps, or None."""
+    """Final held-out MSE of the study's BC run of the same policy and seed with half the steps (the run's `held_out_mse`, which
+    study.bc_doubled reads; its curve's last point where it has none), or None."""
     found = [r for r in groups_of([r for r in select(rows, domain=domain, algorithm="bc", task="standard", seed=seed) if r["curve"]]).get(label, [])
              if 2 * r["curve"][-1][0] == steps]
-    return found[-1]["curve"][-1][2] if found else None
+    return None if not found else found[-1]["curve"][-1][2] if found[-1]["held_out_mse"] is None else found[-1]["held_out_mse"]
 
 
 def last_doubling(curve):
@@ -547,8 +548,9 @@ def bc_budget_table(budget_rows, rows):
     lines = ["", "## Downstream budget: behaviour cloning's held-out error against BC steps", "",
              "One BC run per policy (one seed) at twice the study's steps. Within it: the held-out action MSE, the mean of the evaluations in "
              "0.4-0.5 of its steps and in its last tenth, and its fall over that last doubling (with a decaying learning rate the end of any "
-             "curve flattens, so this says little there). Against the study: the final held-out MSE of the study's run of the same policy and "
-             "seed with half the steps, and this run's fall from it: the study's budget is flat when it is less than 5%. Score: the standard "
+             "curve flattens, so this says little there). Against the study: the final held-out MSE (each run's own, the one study.py's verdict "
+             "reads) of the study's run of the same policy and seed with half the steps, and this run's final one's fall from it: the study's "
+             "budget is flat when it is less than 5%. Score: the standard "
              "task, closed loop, that seed's rollouts.", "",
              "| Domain | Policy | Steps | Held-out MSE, middle | end | Fall over the last doubling | Flat | The study's run, half the steps | "
              "Fall from it | Study's budget flat | Score |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -556,9 +558,9 @@ def bc_budget_table(budget_rows, rows):
     def cells(mid, end, fall):
         return (" | ".join("—" if x is None else f"{x:.4f}" for x in (mid, end)) + f" | {'—' if fall is None else f'{100 * fall:.1f}%'}"
                 + f" | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'}")
-    for (domain, label), (curve, score, seed) in curves.items():
+    for (domain, label), (curve, score, seed, final) in curves.items():
         half = half_budget_error(rows, domain, label, seed, curve[-1][0])
-        fall = None if half is None else (half - curve[-1][2]) / half
+        fall = None if half is None else (half - (curve[-1][2] if final is None else final)) / half
         against = "— | — | —" if half is None else f"{half:.4f} | {100 * fall:.1f}% | {'yes' if fall < 0.05 else 'no'}"
         lines.append(f"| {domain} | {label} | {curve[-1][0]} | {cells(*last_doubling(curve))} | {against} | {score:.3f} |")
     for domain in sorted({d for d, _ in curves}):
@@ -735,7 +737,7 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
     # the downstream budget: held-out error of the longer BC runs against steps, the raw MLP's as a line
     if curves := bc_budget_curves(budget_rows):
         fig, ax = plt.subplots(figsize=(6, 4))
-        for i, ((domain, label), (curve, _, _)) in enumerate(curves.items()):
+        for i, ((domain, label), (curve, *_)) in enumerate(curves.items()):
             ax.plot([c[0] for c in curve], [c[2] for c in curve], marker=".", color=f"C{i}", label=f"{label} ({domain})" if len({d for d, _ in curves}) > 1 else label)
         mlp = [r["held_out_mse"] for r in select(rows, algorithm="bc", task="standard", method="mlp") if r["held_out_mse"] is not None]
         if mlp:

@@ -255,6 +255,15 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
     assert budget["c-bert probe"][6:] == ["yes", "—", "—", "—", "0.250"]  # no study run of the probe at half the steps
     assert budget["mlp (the study's BC runs, mean of 3 seeds)"][3:7] == ["0.0800", "0.0800", "0.0%", "yes"]
     assert (tmp_path / "out" / "bc_budget.png").read_bytes()[:4] == b"\x89PNG"
+    # with each run's final held-out MSE (the one study.bc_doubled reads) the verdict is read from those, not from the curves' last points
+    for name, final in (("a", 0.0700), ("long", 0.0679)):
+        record = json.load(open(runs / name / "scores.json"))
+        json.dump(record | {"scores": [r | {"held_out_mse": final} if r["seed"] == 1 else r for r in record["scores"]]}, open(runs / name / "scores.json", "w"))
+    rows, _ = report.load_runs(str(runs), "study-")
+    budget_rows = [r for r in rows if r["exp_name"].startswith("study-bc-budget-")]
+    md = report.bc_budget_table(budget_rows, [r for r in rows if not r["exp_name"].startswith("study-bc-budget-")])
+    line = next(line for line in md.splitlines() if line.startswith("| hopper | c-bert full"))
+    assert [x.strip() for x in line.split("|")[1:-1]][7:10] == ["0.0700", "3.0%", "yes"]  # 0.0679 is 3% below 0.0700: flat
 
 
 @pytest.mark.slow
