@@ -636,6 +636,28 @@ def aggregate_rows(rows):
     return kept, [k for k in found if k not in kept]
 
 
+def aggregate_table(rows, reps, seed):
+    """Markdown of the aggregate over domains (`aggregate_rows`: the settings Table 1's three policies share), after a blank line: per
+    policy, IQM and mean [95% stratified bootstrap CI] of each task's settings pooled over those domains, and of every setting (the figure's
+    left panel); empty with fewer than two shared domains."""
+    kept, left_out = aggregate_rows(rows)
+    shared = sorted({r["domain"] for rs in kept.values() for r in rs})
+    if len(shared) < 2:
+        return ""
+    lines = ["", "## Aggregate over domains (Figure 2a style)", "",
+             f"Over {', '.join(shared)}: the BC settings Table 1's three policies have all run, pooled per task (a column of rliable's matrix is one "
+             "domain's setting: 1 per domain for the standard task, 11 for sensor failure, 4 for dynamics change; a row one seed), IQM and mean "
+             "[95% stratified bootstrap CI]. Every setting weighs each of them alike, so sensor failure holds 11 of its 16 columns per domain "
+             "(aggregate.png's left panel)." + (f" Left out, run on fewer settings: {', '.join(left_out)}." if left_out else ""), "",
+             "| Policy | Metric | Standard | Sensor failure | Dynamics change | Every setting |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, rs in kept.items():
+        mats = [score_matrix(select(rs, task=task)) for task in ("standard", "sensor_failure", "dynamics_change")] + [score_matrix(rs)]
+        for metric in ("iqm", "mean"):
+            lines.append(f"| {name} | {metric.upper() if metric == 'iqm' else metric} | "
+                         + " | ".join("—" if m is None else cell(estimate(m, metric, reps, seed)) for m in mats) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), points=(), diagnostics=None):
     """Figures 2a, 2b, 3a, 3b (the reference policies as black lines), the held-out BC curves and the
     downstream budget curves (`budget_rows`), the pre-training budget curve (`points`, `diagnostics`: `curve_points`, `embedding_diagnostics`),
@@ -952,7 +974,7 @@ if __name__ == "__main__":
     points = curve_points(pre, rows + parts["curve"] + curve_rows, zeroshot + curve_zeroshot)
     diagnostics = {p[1]: embedding_diagnostics(os.path.join(p[1], "checkpoint.pt")) for p in points if os.path.exists(os.path.join(p[1], "checkpoint.pt"))}
     os.makedirs(args.out, exist_ok=True)
-    md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
+    md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + aggregate_table(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
           + curve_table(points, diagnostics) + bc_budget_table(parts["budget"], rows) + recipe_table(parts["recipe"], args.reps, args.seed)
           + mlp_tuning_table(parts["mlp-tuning"], args.reps, args.seed) + control_table(rows, parts["control"], args.reps, args.seed)
           + sensor_protocol_table(rows, parts["control"], parts["sensor"], args.reps, args.seed))

@@ -337,6 +337,27 @@ def test_the_aggregate_compares_policies_on_the_settings_they_share():
     assert {r["algorithm"] for r in kept["raw MLP"]} == {"bc"} and report.aggregate_rows([]) == ({}, [])
 
 
+def test_the_aggregate_table_pools_each_task_over_the_shared_domains():
+    """The aggregate's table: per policy and task, rliable's IQM and mean on the matrix of that task's settings over the domains every Table 1
+    policy has run (C-BERT on hopper and ant, MTM and the MLP on walker2d too: walker2d stays out); nothing with one shared domain."""
+    rng = np.random.default_rng(3)
+    settings = [("standard", "standard")] + [("sensor_failure", f"sensor_{i}") for i in range(11)] + [("dynamics_change", f"gravity_{i}") for i in range(4)]
+
+    def rows(method, domains, seeds=(1, 2, 3), **kw):
+        return [dict(method=method, objective=kw.get("objective"), finetune=kw.get("finetune"), multi_domain=kw.get("multi_domain"), domain=d,
+                     algorithm="bc", task=t, variant=v, seed=s, score=float(rng.uniform(0, 1))) for d in domains for t, v in settings for s in seeds]
+    bert = rows("pretrained", ["hopper", "ant"], objective="c-bert", finetune="full", multi_domain=True)
+    others = rows("pretrained", ["hopper", "ant", "walker2d"], objective="mtm", finetune="full", multi_domain=True) + rows("mlp", ["hopper", "ant", "walker2d"], seeds=range(1, 21))
+    assert report.aggregate_table(others + [r for r in bert if r["domain"] == "hopper"], 200, 0) == ""  # hopper alone is shared
+    md = report.aggregate_table(others + bert, 200, 0)
+    lines = {(c[0], c[1]): c[2:] for c in ([x.strip() for x in line.split("|")[1:-1]] for line in section(md, "Aggregate over domains") if line.startswith("| "))}
+    mlp = [r for r in others if r["method"] == "mlp" and r["domain"] != "walker2d"]
+    for metric, label in (("iqm", "IQM"), ("mean", "mean")):
+        assert lines[("raw MLP", label)][1] == report.cell(report.estimate(report.score_matrix([r for r in mlp if r["task"] == "sensor_failure"]), metric, 200, 0))
+        assert lines[("component level (C-BERT full)", label)][3] == report.cell(report.estimate(report.score_matrix(bert), metric, 200, 0))
+    assert report.score_matrix([r for r in mlp if r["task"] == "sensor_failure"]).shape == (20, 22)  # 20 seeds x 11 sensors x 2 domains
+
+
 @pytest.mark.slow
 def test_every_domain_fills_its_table1_cells_and_the_heatmap_and_aggregate_are_drawn(tmp_path):
     """Synthetic runs on all four domains: each domain's Table 1 cells hold its own runs, the MLP's tuning and control runs stay out of them,
