@@ -393,10 +393,11 @@ def tables(rows, reps, seed, paper=None):
             comp = best(select(multi, tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
             ref = " / ".join(paper.get(("table1", domain, PAPER_TASKS[task], c), "—") for c in ("mlp_raw_obs", "modality_level", "component_level"))
             lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} | {ref} |")
-    steps = {d: sorted({(r["num_steps"], r["batch_size"]) for r in select(rows, domain=d, algorithm="bc", method="pretrained") if r["num_steps"]}) for d in DOMAINS}
-    if any(steps.values()):  # study.py doubles a domain's transformer BC steps where its bc-budget check asks for it
+    steps = {d: {b: sorted({r["finetune"] for r in rs if (r["num_steps"], r["batch_size"]) == b}) for b in sorted({(r["num_steps"], r["batch_size"]) for r in rs})}
+             for d in DOMAINS if (rs := [r for r in select(rows, domain=d, algorithm="bc", method="pretrained") if r["num_steps"]])}
+    if steps:  # study.py doubles a domain's transformer BC steps where its bc-budget check asks for it; each budget names its fine-tuning modes
         lines += ["", "Behaviour cloning's steps x batch for the pre-trained transformers, per domain: "
-                  + "; ".join(f"{d} {', '.join(f'{n} x {bs}' for n, bs in v)}" for d, v in steps.items() if v) + "."]
+                  + "; ".join(f"{d} " + ", ".join(f"{n} x {bs} ({', '.join(modes)})" for (n, bs), modes in v.items()) for d, v in steps.items()) + "."]
     lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
               "The paper's Table 2 averages the four domains: "
               + "; ".join(f"{task}: multi-domain {paper.get(('table2', 'all', PAPER_TASKS[task], 'multi_domain_pretraining'), '—')}, single-domain "

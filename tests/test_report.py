@@ -65,14 +65,16 @@ def test_cells_equal_rliable_on_the_same_arrays(tmp_path):
 
 
 def test_table1_says_each_domains_transformer_bc_budget(tmp_path):
-    """A domain whose transformers trained twice the steps (study.py's bc-budget verdict) is named with its steps; the raw MLP's are not listed."""
+    """A domain whose transformers trained twice the steps (study.py's bc-budget verdict) is named with its steps, each budget with its
+    fine-tuning modes (the probe trains longer); the raw MLP's are not listed."""
     rng = np.random.default_rng(3)
-    for name, domain, steps, baseline in (("a", "hopper", 6000, "none"), ("b", "halfcheetah", 12000, "none"), ("c", "halfcheetah", 20000, "mlp")):
-        write_run(tmp_path, name, "bc", domain, baseline=baseline, scores=sensor_scores(rng),
-                  extra={"args": {"exp_name": "study-x", "num_steps": steps, "batch_size": 256 if baseline == "mlp" else 64}})
+    for name, domain, steps, baseline, finetune in (("a", "hopper", 6000, "none", "full"), ("b", "halfcheetah", 12000, "none", "full"),
+                                                    ("c", "halfcheetah", 20000, "mlp", "probe"), ("d", "hopper", 20000, "none", "probe")):
+        write_run(tmp_path, name, "bc", domain, baseline=baseline, finetune=finetune, scores=sensor_scores(rng),
+                  extra={"args": {"exp_name": "study-x", "num_steps": steps, "batch_size": 256 if steps == 20000 else 64}})
     rows, _ = report.load_runs(str(tmp_path))
     line = next(line for line in section(report.tables(rows, 100, 0), "Table 1") if line.startswith("Behaviour cloning's steps"))
-    assert line.endswith(": halfcheetah 12000 x 64; hopper 6000 x 64.") and "20000" not in line
+    assert line.endswith(": halfcheetah 12000 x 64 (full); hopper 6000 x 64 (full), 20000 x 256 (probe).")
 
 
 def test_best_of_objectives_and_missing_table2(tmp_path):
