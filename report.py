@@ -393,11 +393,14 @@ def tables(rows, reps, seed, paper=None):
             comp = best(select(multi, tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
             ref = " / ".join(paper.get(("table1", domain, PAPER_TASKS[task], c), "—") for c in ("mlp_raw_obs", "modality_level", "component_level"))
             lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} | {ref} |")
-    steps = {d: {b: sorted({r["finetune"] for r in rs if (r["num_steps"], r["batch_size"]) == b}) for b in sorted({(r["num_steps"], r["batch_size"]) for r in rs})}
-             for d in DOMAINS if (rs := [r for r in select(rows, domain=d, algorithm="bc", method="pretrained") if r["num_steps"]])}
-    if steps:  # study.py doubles a domain's transformer BC steps where its bc-budget check asks for it; each budget names its fine-tuning modes
+    steps = {}  # {domain: {(steps, batch): fine-tuning modes}}: study.py doubles a domain's transformer BC steps where its bc-budget check asks for it
+    for r in select(rows, algorithm="bc", method="pretrained"):
+        if r["num_steps"]:
+            steps.setdefault(r["domain"], {}).setdefault((r["num_steps"], r["batch_size"]), set()).add(r["finetune"])
+    if steps:
         lines += ["", "Behaviour cloning's steps x batch for the pre-trained transformers, per domain: "
-                  + "; ".join(f"{d} " + ", ".join(f"{n} x {bs} ({', '.join(modes)})" for (n, bs), modes in v.items()) for d, v in steps.items()) + "."]
+                  + "; ".join(f"{d} " + ", ".join(f"{n} x {bs} ({', '.join(sorted(modes))})" for (n, bs), modes in sorted(steps[d].items()))
+                              for d in DOMAINS if d in steps) + "."]
     lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
               "The paper's Table 2 averages the four domains: "
               + "; ".join(f"{task}: multi-domain {paper.get(('table2', 'all', PAPER_TASKS[task], 'multi_domain_pretraining'), '—')}, single-domain "
@@ -511,24 +514,28 @@ def budget_table(zeroshot):
     return "\n".join(lines) + "\n"
 
 
+def final_error(row):
+    """A BC run's final held-out MSE for one seed: its `held_out_mse` (the one study.bc_doubled reads), its curve's last point where it has none."""
+    return row["curve"][-1][2] if row["held_out_mse"] is None else row["held_out_mse"]
+
+
 def bc_budget_curves(budget_rows):
-    """{(domain, policy label): (curve [[step, training loss, held-out MSE]], standard-task score, seed, final held-out MSE or None)} of the
+    """{(domain, policy label): (curve [[step, training loss, held-out MSE]], standard-task score, seed, final held-out MSE)} of the
     downstream budget runs (one seed each; of two runs of one policy, the later by path counts)."""
     out = {}
     for domain in sorted({r["domain"] for r in budget_rows}):
         for label, group in sorted(groups_of([r for r in select(budget_rows, domain=domain, task="standard") if r["curve"]]).items()):
             latest = max(r["run"] for r in group)
             last = [r for r in group if r["run"] == latest]
-            out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])), last[0]["seed"], last[0]["held_out_mse"])
+            out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])), last[0]["seed"], final_error(last[0]))
     return out
 
 
 def half_budget_error(rows, domain, label, seed, steps):
-    """Final held-out MSE of the study's BC run of the same policy and seed with half the steps (the run's `held_out_mse`, which
-    study.bc_doubled reads; its curve's last point where it has none), or None."""
+    """`final_error` of the study's BC run of the same policy and seed with half the steps, or None."""
     found = [r for r in groups_of([r for r in select(rows, domain=domain, algorithm="bc", task="standard", seed=seed) if r["curve"]]).get(label, [])
              if 2 * r["curve"][-1][0] == steps]
-    return None if not found else found[-1]["curve"][-1][2] if found[-1]["held_out_mse"] is None else found[-1]["held_out_mse"]
+    return final_error(found[-1]) if found else None
 
 
 def last_doubling(curve):
@@ -561,7 +568,7 @@ def bc_budget_table(budget_rows, rows):
                 + f" | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'}")
     for (domain, label), (curve, score, seed, final) in curves.items():
         half = half_budget_error(rows, domain, label, seed, curve[-1][0])
-        fall = None if half is None else (half - (curve[-1][2] if final is None else final)) / half
+        fall = None if half is None else (half - final) / half
         against = "— | — | —" if half is None else f"{half:.4f} | {100 * fall:.1f}% | {'yes' if fall < 0.05 else 'no'}"
         lines.append(f"| {domain} | {label} | {curve[-1][0]} | {cells(*last_doubling(curve))} | {against} | {score:.3f} |")
     for domain in sorted({d for d, _ in curves}):
