@@ -294,7 +294,8 @@ def test_torchrun_two_processes(synthetic_data, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", os.path.join(ROOT, "pasta_cbert.py"),
            "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "1"]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    errors = "\n".join(line for line in proc.stderr.splitlines() if not line.startswith("wandb:"))  # rank 0's wandb summary would crowd out a rank's error
+    assert proc.returncode == 0, errors[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()  # rank 0 alone writes
     config = json.load(open(run_dir / "config.json"))
     assert config["world_size"] == 2
