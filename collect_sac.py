@@ -97,8 +97,23 @@ class Args:
 AUTO_BACKENDS = {"halfcheetah": "positional", "hopper": "mjx", "walker2d": "mjx", "ant": "positional"}
 """--backend auto: MuJoCo's own physics (mjx) where positional makes standing still a local optimum SAC does not leave (docs/datasets.md)"""
 # settings a checkpoint must share with the command that resumes it
-RESUME_KEYS = ("seed", "num_agents", "num_envs", "episode_length", "learning_rate", "gamma", "tau", "batch_size", "hidden_size",
-               "buffer_size", "updates_per_step", "learning_starts", "chunk_steps", "eval_interval", "num_eval_envs")
+RESUME_KEYS = (
+    "seed",
+    "num_agents",
+    "num_envs",
+    "episode_length",
+    "learning_rate",
+    "gamma",
+    "tau",
+    "batch_size",
+    "hidden_size",
+    "buffer_size",
+    "updates_per_step",
+    "learning_starts",
+    "chunk_steps",
+    "eval_interval",
+    "num_eval_envs",
+)
 
 
 def clearly_above(expert: float, references) -> bool:
@@ -112,19 +127,33 @@ def check_args(args: Args) -> list:
         domains = common.resolve_domains(args.domains)
     except ValueError as e:
         raise SystemExit(f"error: {e}")
-    for name in ("num_agents", "total_timesteps", "num_envs", "batch_size", "buffer_size", "num_eval_envs", "chunk_steps", "episode_length",
-                 "eval_interval", "checkpoint_every"):
+    for name in (
+        "num_agents",
+        "total_timesteps",
+        "num_envs",
+        "batch_size",
+        "buffer_size",
+        "num_eval_envs",
+        "chunk_steps",
+        "episode_length",
+        "eval_interval",
+        "checkpoint_every",
+    ):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("keep_fraction", "expert_span"):
         if not 0 < getattr(args, name) <= 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be in (0, 1], got {getattr(args, name)}")
     if args.updates_per_step * args.num_envs < 0.5:
-        raise SystemExit(f"error: --updates-per-step x --num-envs must be at least one update per iteration, got {args.updates_per_step}")
+        raise SystemExit(
+            f"error: --updates-per-step x --num-envs must be at least one update per iteration, got {args.updates_per_step}"
+        )
     if args.backend not in ("auto", "positional", "spring", "generalized", "mjx"):
         raise SystemExit(f"error: unknown --backend {args.backend!r}; valid: auto, positional, spring, generalized, mjx")
     if args.buffer_size < args.keep_fraction * args.total_timesteps:
-        raise SystemExit("error: --buffer-size must hold keep_fraction * total_timesteps (the kept data is read from the replay buffer)")
+        raise SystemExit(
+            "error: --buffer-size must hold keep_fraction * total_timesteps (the kept data is read from the replay buffer)"
+        )
     for d in domains:
         path = os.path.join(args.output_dir, f"{d}.npz")
         if os.path.exists(path) and not args.overwrite:
@@ -140,8 +169,10 @@ def renderer_check():
 
         mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 240, 320).close()
     except Exception as e:  # noqa: BLE001 - whatever the GL back-end raised
-        raise SystemExit(f"error: --capture-video cannot start MuJoCo's renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
-                         "on Debian/Ubuntu install EGL with `apt-get install libegl1 libgl1-mesa-dri`, or set MUJOCO_GL=osmesa (libosmesa6)")
+        raise SystemExit(
+            f"error: --capture-video cannot start MuJoCo's renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
+            "on Debian/Ubuntu install EGL with `apt-get install libegl1 libgl1-mesa-dri`, or set MUJOCO_GL=osmesa (libosmesa6)"
+        )
 
 
 def render_video(mj_model, trajectory, path: str, fps: float, height: int = 240, width: int = 320):
@@ -209,7 +240,14 @@ if __name__ == "__main__":
     os.makedirs(args.output_dir, exist_ok=True)
     import wandb
 
-    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=asdict(args), dir=run_dir)
+    wandb.init(
+        project=args.wandb_project,
+        entity=args.wandb_entity,
+        mode=args.wandb_mode,
+        name=run_name,
+        config=asdict(args),
+        dir=run_dir,
+    )
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump({"args": asdict(args), "command": " ".join(sys.argv)}, f, indent=2)
 
@@ -270,10 +308,16 @@ if __name__ == "__main__":
             changed = [k for k in settings if info["settings"].get(k) != settings[k]]
             if changed:
                 was = ", ".join(f"--{k.replace('_', '-')} {info['settings'].get(k)}" for k in changed)
-                raise SystemExit(f"error: {ckpt_path} was written with other settings ({was}); pass them again, or --no-resume to start afresh")
+                raise SystemExit(
+                    f"error: {ckpt_path} was written with other settings ({was}); pass them again, or --no-resume to start afresh"
+                )
             if info["it"] > iterations:
-                raise SystemExit(f"error: {ckpt_path} is at {info['it'] * E} steps per agent, past --total-timesteps {args.total_timesteps}")
-        env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=A * E, backend=backend)
+                raise SystemExit(
+                    f"error: {ckpt_path} is at {info['it'] * E} steps per agent, past --total-timesteps {args.total_timesteps}"
+                )
+        env = envs.create(
+            spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=A * E, backend=backend
+        )
         actor, critic = Actor(L, args.hidden_size), TwinCritic(args.hidden_size)
         adam = optax.adam(args.learning_rate)
 
@@ -282,8 +326,15 @@ if __name__ == "__main__":
             actor_params = actor.init(ka, jnp.zeros((1, K)))
             critic_params = critic.init(kc, jnp.zeros((1, K)), jnp.zeros((1, L)))
             log_alpha = jnp.zeros(())
-            return dict(actor=actor_params, critic=critic_params, target=critic_params, log_alpha=log_alpha,
-                        actor_opt=adam.init(actor_params), critic_opt=adam.init(critic_params), alpha_opt=adam.init(log_alpha))
+            return dict(
+                actor=actor_params,
+                critic=critic_params,
+                target=critic_params,
+                log_alpha=log_alpha,
+                actor_opt=adam.init(actor_params),
+                critic_opt=adam.init(critic_params),
+                alpha_opt=adam.init(log_alpha),
+            )
 
         def sac_update(learner, buffer, filled, key):
             """One SAC gradient step of one agent (CleanRL's losses, automatic temperature)."""
@@ -313,8 +364,15 @@ if __name__ == "__main__":
             grad = jax.grad(lambda la: -la * entropy_gap)(learner["log_alpha"])
             upd, alpha_opt = adam.update(grad, learner["alpha_opt"])
             target = jax.tree.map(lambda t_, c: (1 - args.tau) * t_ + args.tau * c, learner["target"], critic_params)
-            new = dict(actor=actor_params, critic=critic_params, target=target, log_alpha=optax.apply_updates(learner["log_alpha"], upd),
-                       actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt)
+            new = dict(
+                actor=actor_params,
+                critic=critic_params,
+                target=target,
+                log_alpha=optax.apply_updates(learner["log_alpha"], upd),
+                actor_opt=actor_opt,
+                critic_opt=critic_opt,
+                alpha_opt=alpha_opt,
+            )
             return new, jnp.stack([q_loss, pi_loss, alpha])
 
         def iteration(carry, it):
@@ -327,11 +385,19 @@ if __name__ == "__main__":
             nstate = env.step(env_state, act.reshape(A * E, L))
             done, trunc = nstate.done, nstate.info["truncation"]
             row = it % cap
-            step = dict(obs=obs, act=act, rew=nstate.reward.reshape(A, E), next_obs=nstate.obs.reshape(A, E, K),
-                        term=(done * (1 - trunc)).reshape(A, E), done=done.reshape(A, E))
+            step = dict(
+                obs=obs,
+                act=act,
+                rew=nstate.reward.reshape(A, E),
+                next_obs=nstate.obs.reshape(A, E, K),
+                term=(done * (1 - trunc)).reshape(A, E),
+                done=done.reshape(A, E),
+            )
             buffer = {k: buffer[k].at[:, row].set(v.astype(buffer[k].dtype)) for k, v in step.items()}
             ep_return, ep_length = ep_return + nstate.reward, ep_length + 1
-            stats = stats + jnp.stack([(x * done).reshape(A, E).sum(1) for x in (ep_return, ep_length, jnp.ones_like(done))], 1)  # (A, 3)
+            stats = stats + jnp.stack(
+                [(x * done).reshape(A, E).sum(1) for x in (ep_return, ep_length, jnp.ones_like(done))], 1
+            )  # (A, 3)
             ep_return, ep_length = ep_return * (1 - done), ep_length * (1 - done)
             # every env that is done starts again from its own fresh random state
             env_state = jax.lax.cond(done.any(), lambda: tree_where(done > 0, env.reset(ks), nstate), lambda: nstate)
@@ -352,12 +418,16 @@ if __name__ == "__main__":
             carry = (learner, buffer, env_state, ep_return, ep_length, jnp.zeros((A, 3)), key)
             carry, losses = jax.lax.scan(iteration, carry, it0 + jnp.arange(args.chunk_steps))
             learner, buffer, env_state, ep_return, ep_length, stats, key = carry
-            env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)  # strong types, as reset's: one compile, not two
+            env_state = jax.tree.map(
+                lambda x: jnp.asarray(x, x.dtype), env_state
+            )  # strong types, as reset's: one compile, not two
             return learner, buffer, env_state, ep_return, ep_length, key, stats, losses.mean(0)
 
         # deterministic evaluation of every agent, beside the two reference policies: zero action and uniform random actions
         n = args.num_eval_envs
-        eval_env = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=(A + 2) * n, backend=backend)
+        eval_env = envs.create(
+            spec.brax_env, episode_length=args.episode_length, auto_reset=False, batch_size=(A + 2) * n, backend=backend
+        )
 
         @jax.jit
         def evaluate(actor_params, key):
@@ -366,24 +436,35 @@ if __name__ == "__main__":
                 key, ka = jax.random.split(key)
                 obs = state.obs.reshape(A + 2, n, K)
                 policy = jnp.tanh(jax.vmap(actor.apply)(actor_params, obs[:A])[0])
-                act = jnp.concatenate([policy, jnp.zeros((1, n, L)), jax.random.uniform(ka, (1, n, L), minval=-1.0, maxval=1.0)])
+                act = jnp.concatenate(
+                    [policy, jnp.zeros((1, n, L)), jax.random.uniform(ka, (1, n, L), minval=-1.0, maxval=1.0)]
+                )
                 state = eval_env.step(state, act.reshape(-1, L))
                 total, length = total + jnp.where(alive > 0, state.reward, 0.0), length + alive
                 return state, total, length, alive * (1 - state.done), t + 1, key
 
             key, kr = jax.random.split(key)
             init = (eval_env.reset(kr), jnp.zeros((A + 2) * n), jnp.zeros((A + 2) * n), jnp.ones((A + 2) * n), 0, key)
-            _, total, length, _, _, _ = jax.lax.while_loop(lambda c: (c[4] < args.episode_length) & (c[3].sum() > 0), step, init)
+            _, total, length, _, _, _ = jax.lax.while_loop(
+                lambda c: (c[4] < args.episode_length) & (c[3].sum() > 0), step, init
+            )
             return total.reshape(A + 2, n), length.reshape(A + 2, n)
 
         key = jax.random.PRNGKey(args.seed)
         key, kenv = jax.random.split(key)
         learner = jax.vmap(init_learner)(jnp.stack([jax.random.PRNGKey(args.seed + i) for i in range(A)]))
         shapes = dict(obs=K, act=L, rew=None, next_obs=K, term=None, done=None)
-        buffer = {k: jnp.zeros((A, cap, E) + ((d,) if d else ()), jnp.bool_ if k == "done" else jnp.float32) for k, d in shapes.items()}
+        buffer = {
+            k: jnp.zeros((A, cap, E) + ((d,) if d else ()), jnp.bool_ if k == "done" else jnp.float32)
+            for k, d in shapes.items()
+        }
         env_state = env.reset(kenv)
         ep_return, ep_length = jnp.zeros(A * E), jnp.zeros(A * E)  # returns and lengths of the episodes under way
-        curve, start_it, time_before = [], 0, 0.0  # curve: [env steps, per-agent, zero-action and random mean returns, same for lengths]
+        curve, start_it, time_before = (
+            [],
+            0,
+            0.0,
+        )  # curve: [env steps, per-agent, zero-action and random mean returns, same for lengths]
         if resume:
             with np.load(ckpt_path) as f:
                 state = (learner, env_state, ep_return, ep_length, key)
@@ -393,35 +474,72 @@ if __name__ == "__main__":
             curve, start_it, time_before = info["curve"], info["it"], info["wall_time_s"]
             print(f"{domain}: resuming from {ckpt_path} at {start_it * E:,} steps per agent")
         t_start = time.time()
-        pbar = tqdm(range(start_it, iterations, args.chunk_steps), total=iterations // args.chunk_steps, initial=start_it // args.chunk_steps,
-                    desc=f"{domain} SAC ({backend})", unit="chunk")
+        pbar = tqdm(
+            range(start_it, iterations, args.chunk_steps),
+            total=iterations // args.chunk_steps,
+            initial=start_it // args.chunk_steps,
+            desc=f"{domain} SAC ({backend})",
+            unit="chunk",
+        )
         for it0 in pbar:
-            learner, buffer, env_state, ep_return, ep_length, key, stats, losses = train_chunk(learner, buffer, env_state, ep_return, ep_length, key, it0)
+            learner, buffer, env_state, ep_return, ep_length, key, stats, losses = train_chunk(
+                learner, buffer, env_state, ep_return, ep_length, key, it0
+            )
             stats, losses = np.asarray(stats), np.asarray(losses)
             if not np.isfinite(losses).all() or not np.isfinite(np.asarray(env_state.obs)).all():
-                raise SystemExit(f"error: NaN in the SAC learner ({domain}, after {(it0 + args.chunk_steps) * E} steps per agent); lower --learning-rate")
+                raise SystemExit(
+                    f"error: NaN in the SAC learner ({domain}, after {(it0 + args.chunk_steps) * E} steps per agent); lower --learning-rate"
+                )
             env_steps, last = (it0 + args.chunk_steps) * E, it0 + args.chunk_steps == iterations
-            log = {f"{domain}/critic_loss": float(losses[:, 0].mean()), f"{domain}/actor_loss": float(losses[:, 1].mean()),
-                   f"{domain}/alpha": float(losses[:, 2].mean()), f"{domain}/env_steps": env_steps,
-                   f"{domain}/steps_per_second": (env_steps - start_it * E) * A / (time.time() - t_start)}
+            log = {
+                f"{domain}/critic_loss": float(losses[:, 0].mean()),
+                f"{domain}/actor_loss": float(losses[:, 1].mean()),
+                f"{domain}/alpha": float(losses[:, 2].mean()),
+                f"{domain}/env_steps": env_steps,
+                f"{domain}/steps_per_second": (env_steps - start_it * E) * A / (time.time() - t_start),
+            }
             if stats[:, 2].any():  # training episodes (stochastic policy) that ended in this chunk
-                log.update({f"{domain}/train_episode_return": float(stats[:, 0].sum() / stats[:, 2].sum()),
-                            f"{domain}/train_episode_length": float(stats[:, 1].sum() / stats[:, 2].sum())})
+                log.update(
+                    {
+                        f"{domain}/train_episode_return": float(stats[:, 0].sum() / stats[:, 2].sum()),
+                        f"{domain}/train_episode_length": float(stats[:, 1].sum() / stats[:, 2].sum()),
+                    }
+                )
             if last or env_steps // args.eval_interval > (env_steps - args.chunk_steps * E) // args.eval_interval:
-                returns, lengths = (np.asarray(x).mean(1) for x in evaluate(learner["actor"], jax.random.fold_in(jax.random.PRNGKey(args.seed + 10_000), env_steps)))
+                returns, lengths = (
+                    np.asarray(x).mean(1)
+                    for x in evaluate(learner["actor"], jax.random.fold_in(jax.random.PRNGKey(args.seed + 10_000), env_steps))
+                )
                 curve.append([env_steps, returns.tolist(), lengths.tolist()])
-                log.update({f"{domain}/eval_return": float(returns[:A].mean()), f"{domain}/eval_length": float(lengths[:A].mean()),
-                            f"{domain}/zero_action_return": float(returns[A]), f"{domain}/random_return": float(returns[A + 1])})
-                pbar.set_postfix(eval=f"{returns[:A].mean():.0f}", zero=f"{returns[A]:.0f}", steps=env_steps, sps=f"{log[f'{domain}/steps_per_second']:.0f}")
+                log.update(
+                    {
+                        f"{domain}/eval_return": float(returns[:A].mean()),
+                        f"{domain}/eval_length": float(lengths[:A].mean()),
+                        f"{domain}/zero_action_return": float(returns[A]),
+                        f"{domain}/random_return": float(returns[A + 1]),
+                    }
+                )
+                pbar.set_postfix(
+                    eval=f"{returns[:A].mean():.0f}",
+                    zero=f"{returns[A]:.0f}",
+                    steps=env_steps,
+                    sps=f"{log[f'{domain}/steps_per_second']:.0f}",
+                )
             wandb.log(log)
             if last or ((it0 - start_it) // args.chunk_steps + 1) % args.checkpoint_every == 0:
                 state = jax.tree.leaves((learner, env_state, ep_return, ep_length, key))
                 filled = min(it0 + args.chunk_steps, cap)
-                info = dict(it=it0 + args.chunk_steps, settings=settings, curve=curve, wall_time_s=time_before + time.time() - t_start)
+                info = dict(
+                    it=it0 + args.chunk_steps, settings=settings, curve=curve, wall_time_s=time_before + time.time() - t_start
+                )
                 os.makedirs(os.path.dirname(ckpt_path), exist_ok=True)
                 with open(ckpt_path + ".tmp", "wb") as f:  # write then rename: a checkpoint is whole or absent
-                    np.savez(f, info=np.array(json.dumps(info)), **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(state)},
-                             **{f"buffer_{k}": np.asarray(v[:, :filled]) for k, v in buffer.items()})
+                    np.savez(
+                        f,
+                        info=np.array(json.dumps(info)),
+                        **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(state)},
+                        **{f"buffer_{k}": np.asarray(v[:, :filled]) for k, v in buffer.items()},
+                    )
                 os.replace(ckpt_path + ".tmp", ckpt_path)
         train_time = time_before + time.time() - t_start
 
@@ -441,7 +559,9 @@ if __name__ == "__main__":
         final_obs, ep_returns, ep_lengths, ep_agent = [], [], [], []
         for a in range(A):
             episodes = [(e, s, stop, end) for e in range(E) for (s, stop, end) in split_episodes(host["done"][a, :, e], t0)]
-            keep = select_latest([ep[3] for ep in episodes], [ep[2] - ep[1] for ep in episodes], total_iters * E, args.keep_fraction)
+            keep = select_latest(
+                [ep[3] for ep in episodes], [ep[2] - ep[1] for ep in episodes], total_iters * E, args.keep_fraction
+            )
             for i in sorted(keep, key=lambda i: episodes[i][3]):
                 e, s, stop, _ = episodes[i]
                 columns["observations"].append(host["obs"][a, s:stop, e])
@@ -456,24 +576,60 @@ if __name__ == "__main__":
                 ep_agent.append(a)
         if not ep_returns:
             raise SystemExit(f"error: no complete episode was recorded for {domain}; raise --total-timesteps")
-        data = {k: np.concatenate(v).astype(np.float32 if k in ("observations", "actions", "rewards") else bool) for k, v in columns.items()}
-        data.update(final_observations=np.stack(final_obs).astype(np.float32), episode_returns=np.array(ep_returns, np.float32),
-                    episode_lengths=np.array(ep_lengths, np.int64), episode_agents=np.array(ep_agent, np.int16))
+        data = {
+            k: np.concatenate(v).astype(np.float32 if k in ("observations", "actions", "rewards") else bool)
+            for k, v in columns.items()
+        }
+        data.update(
+            final_observations=np.stack(final_obs).astype(np.float32),
+            episode_returns=np.array(ep_returns, np.float32),
+            episode_lengths=np.array(ep_lengths, np.int64),
+            episode_agents=np.array(ep_agent, np.int16),
+        )
         metadata = {
-            "domain": domain, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names),
-            "brax_version": brax.__version__, "jax_version": jax.__version__, "backend": backend,
-            "sac": {k: getattr(args, k) for k in ("learning_rate", "gamma", "tau", "batch_size", "hidden_size", "buffer_size", "updates_per_step", "learning_starts", "num_envs")},
-            "seeds": [args.seed + i for i in range(A)], "steps_per_agent": steps_per_agent, "keep_fraction": args.keep_fraction, "expert_span": args.expert_span,
-            "episode_length": args.episode_length, "wall_time_s": round(time_before + time.time() - t_start, 1),
+            "domain": domain,
+            "obs_names": list(spec.obs_names),
+            "act_names": list(spec.act_names),
+            "brax_version": brax.__version__,
+            "jax_version": jax.__version__,
+            "backend": backend,
+            "sac": {
+                k: getattr(args, k)
+                for k in (
+                    "learning_rate",
+                    "gamma",
+                    "tau",
+                    "batch_size",
+                    "hidden_size",
+                    "buffer_size",
+                    "updates_per_step",
+                    "learning_starts",
+                    "num_envs",
+                )
+            },
+            "seeds": [args.seed + i for i in range(A)],
+            "steps_per_agent": steps_per_agent,
+            "keep_fraction": args.keep_fraction,
+            "expert_span": args.expert_span,
+            "episode_length": args.episode_length,
+            "wall_time_s": round(time_before + time.time() - t_start, 1),
             "train_time_s": round(train_time, 1),
-            "command": " ".join(["python"] + sys.argv), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "num_transitions": int(len(data["rewards"])), "num_episodes": len(ep_returns),
-            "num_terminated_episodes": int(data["terminals"].sum()), "mean_episode_length": float(np.mean(ep_lengths)),
+            "command": " ".join(["python"] + sys.argv),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "num_transitions": int(len(data["rewards"])),
+            "num_episodes": len(ep_returns),
+            "num_terminated_episodes": int(data["terminals"].sum()),
+            "mean_episode_length": float(np.mean(ep_lengths)),
             # a transition's episode return, averaged over transitions: short episodes do not outweigh long ones
-            "dataset_mean_return": float(np.average(ep_returns, weights=ep_lengths)), "dataset_mean_episode_return": float(np.mean(ep_returns)),
-            "expert_return": float(expert_per_agent.mean()), "expert_return_per_agent": expert_per_agent.tolist(),
-            "expert_eval_steps": [c[0] for c in kept_span], "expert_episode_length": float(np.mean([c[2][:A] for c in kept_span])),
-            "zero_action_return": zero_return, "random_return": random_ret, "num_eval_rollouts": n,
+            "dataset_mean_return": float(np.average(ep_returns, weights=ep_lengths)),
+            "dataset_mean_episode_return": float(np.mean(ep_returns)),
+            "expert_return": float(expert_per_agent.mean()),
+            "expert_return_per_agent": expert_per_agent.tolist(),
+            "expert_eval_steps": [c[0] for c in kept_span],
+            "expert_episode_length": float(np.mean([c[2][:A] for c in kept_span])),
+            "zero_action_return": zero_return,
+            "random_return": random_ret,
+            "num_eval_rollouts": n,
             "learning_curve": curve,
         }
         path = os.path.join(args.output_dir, f"{domain}.npz")
@@ -485,16 +641,30 @@ if __name__ == "__main__":
             import flax
 
             leaves = flax.traverse_util.flatten_dict(flax.core.unfreeze(learner["actor"]), sep="/")
-            info = {"domain": domain, "backend": backend, "hidden_size": args.hidden_size, "obs_dim": K, "act_dim": L, "seeds": metadata["seeds"],
-                    "expert_return_per_agent": metadata["expert_return_per_agent"], "action": "tanh(mean) of the first Dense output"}
+            info = {
+                "domain": domain,
+                "backend": backend,
+                "hidden_size": args.hidden_size,
+                "obs_dim": K,
+                "act_dim": L,
+                "seeds": metadata["seeds"],
+                "expert_return_per_agent": metadata["expert_return_per_agent"],
+                "action": "tanh(mean) of the first Dense output",
+            }
             with open(os.path.join(args.output_dir, f"{domain}.actors.npz.tmp"), "wb") as f:
                 np.savez(f, info=np.array(json.dumps(info)), **{k: np.asarray(v) for k, v in leaves.items()})
-            os.replace(os.path.join(args.output_dir, f"{domain}.actors.npz.tmp"), os.path.join(args.output_dir, f"{domain}.actors.npz"))
+            os.replace(
+                os.path.join(args.output_dir, f"{domain}.actors.npz.tmp"),
+                os.path.join(args.output_dir, f"{domain}.actors.npz"),
+            )
         if args.capture_video:  # the best agent's deterministic policy, one episode from a fixed start
             best = int(np.argmax(expert_per_agent))
             single = envs.create(spec.brax_env, episode_length=args.episode_length, auto_reset=False, backend=backend)
             # the step's state typed as reset types it (Brax's step returns some fields weakly typed), so that the second step runs the first one's compile
-            reset_one, step_one = jax.jit(single.reset), jax.jit(lambda s, a: jax.tree.map(lambda x: x.astype(x.dtype), single.step(s, a)))
+            reset_one, step_one = (
+                jax.jit(single.reset),
+                jax.jit(lambda s, a: jax.tree.map(lambda x: x.astype(x.dtype), single.step(s, a))),
+            )
             act_one = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]))
             # the start key committed to the device, as the actor's parameters are: else the step compiles twice (uncommitted, then committed states)
             start = jax.device_put(jax.random.PRNGKey(args.seed + 20_000), jax.devices()[0])
@@ -510,13 +680,26 @@ if __name__ == "__main__":
             print(f"-> {path}: agent {best}, return {ret:.0f} over {len(frames)} steps, rendered in {time.time() - t0:.0f} s")
             if args.wandb_mode != "disabled":
                 wandb.log({f"videos/{domain}_expert": wandb.Video(path, format="mp4")})
-        summary[domain] = {k: metadata[k] for k in ("num_transitions", "num_episodes", "dataset_mean_return", "expert_return", "zero_action_return",
-                                                    "random_return", "wall_time_s")}
+        summary[domain] = {
+            k: metadata[k]
+            for k in (
+                "num_transitions",
+                "num_episodes",
+                "dataset_mean_return",
+                "expert_return",
+                "zero_action_return",
+                "random_return",
+                "wall_time_s",
+            )
+        }
         wandb.summary.update({f"{domain}/{k}": v for k, v in summary[domain].items()})
         print(f"{domain}: {json.dumps(summary[domain])} -> {path}")
         if not clearly_above(metadata["expert_return"], [zero_return, random_ret]):
-            print(f"warning: {domain}: the expert return {metadata['expert_return']:.0f} is not clearly above the zero-action ({zero_return:.0f}) "
-                  f"and random ({random_ret:.0f}) returns; raise --total-timesteps", file=sys.stderr)
+            print(
+                f"warning: {domain}: the expert return {metadata['expert_return']:.0f} is not clearly above the zero-action ({zero_return:.0f}) "
+                f"and random ({random_ret:.0f}) returns; raise --total-timesteps",
+                file=sys.stderr,
+            )
 
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

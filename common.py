@@ -19,7 +19,7 @@ components 1..K, action components K+1..K+L); the environment token and padding 
 
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -64,13 +64,19 @@ def _planar(joints):  # hopper, walker2d, halfcheetah: q[1:] then qd (x position
 
 
 DOMAINS = {
-    "halfcheetah": DomainSpec("halfcheetah", 0, "halfcheetah", _planar(_CHEETAH_JOINTS), tuple(f"{j}_torque" for j in _CHEETAH_JOINTS)),
+    "halfcheetah": DomainSpec(
+        "halfcheetah", 0, "halfcheetah", _planar(_CHEETAH_JOINTS), tuple(f"{j}_torque" for j in _CHEETAH_JOINTS)
+    ),
     "hopper": DomainSpec("hopper", 1, "hopper", _planar(_HOPPER_JOINTS), tuple(f"{j}_torque" for j in _HOPPER_JOINTS)),
     "walker2d": DomainSpec("walker2d", 2, "walker2d", _planar(_WALKER_JOINTS), tuple(f"{j}_torque" for j in _WALKER_JOINTS)),
     "ant": DomainSpec(
-        "ant", 3, "ant",
-        ("torso_z", "torso_qw", "torso_qx", "torso_qy", "torso_qz") + tuple(f"{j}_angle" for j in _ANT_JOINTS)
-        + ("torso_vx", "torso_vy", "torso_vz", "torso_wx", "torso_wy", "torso_wz") + tuple(f"{j}_angvel" for j in _ANT_JOINTS),
+        "ant",
+        3,
+        "ant",
+        ("torso_z", "torso_qw", "torso_qx", "torso_qy", "torso_qz")
+        + tuple(f"{j}_angle" for j in _ANT_JOINTS)
+        + ("torso_vx", "torso_vy", "torso_vz", "torso_wx", "torso_wy", "torso_wz")
+        + tuple(f"{j}_angvel" for j in _ANT_JOINTS),
         tuple(f"{j}_torque" for j in _ANT_JOINTS),
     ),
 }
@@ -197,8 +203,15 @@ def token_store(dataset_path: str, tokenizer: Tokenizer, domain: str):
                 obs, act, starts = f["observations"], f["actions"], f["episode_starts"]
         except Exception as e:
             raise ValueError(f"cannot read dataset {dataset_path}: {type(e).__name__}: {e}")
-        if obs.ndim != 2 or obs.shape[1] != spec.obs_dim or act.shape != (len(obs), spec.act_dim) or starts.shape != (len(obs),):
-            raise ValueError(f"{dataset_path}: observations {obs.shape} / actions {act.shape} do not match {domain} ({spec.obs_dim} / {spec.act_dim})")
+        if (
+            obs.ndim != 2
+            or obs.shape[1] != spec.obs_dim
+            or act.shape != (len(obs), spec.act_dim)
+            or starts.shape != (len(obs),)
+        ):
+            raise ValueError(
+                f"{dataset_path}: observations {obs.shape} / actions {act.shape} do not match {domain} ({spec.obs_dim} / {spec.act_dim})"
+            )
         if len(obs) == 0 or not starts[0]:
             raise ValueError(f"{dataset_path}: empty, or the first step does not start an episode")
         if tokenizer.vocab_size > 65536:
@@ -384,7 +397,9 @@ class SelfAttention(nn.Module):
                 attn_mask = before if attn_mask is None else attn_mask & before
             causal, T = False, 1
         drop = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=drop, is_causal=causal and attn_mask is None)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=drop, is_causal=causal and attn_mask is None
+        )
         return self.proj(y.transpose(1, 2).reshape(B, T, D))
 
 
@@ -394,14 +409,18 @@ class Block(nn.Module):
         self.ln1, self.ln2 = nn.LayerNorm(cfg.n_embd), nn.LayerNorm(cfg.n_embd)
         self.attn = SelfAttention(cfg)
         hidden = cfg.mlp_ratio * cfg.n_embd
-        self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, hidden), nn.GELU(), nn.Linear(hidden, cfg.n_embd), nn.Dropout(cfg.dropout))
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.n_embd, hidden), nn.GELU(), nn.Linear(hidden, cfg.n_embd), nn.Dropout(cfg.dropout)
+        )
 
     def forward(self, x, attn_mask, causal, rope, query=None):
         """(B, T, D) -> (B, T, D); with `query` (B,), only position query[b] of each sequence: (B, D)."""
         if query is None:
             x = x + self.attn(self.ln1(x), attn_mask, causal, rope)
             return x + self.mlp(self.ln2(x))
-        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(self.ln1(x), attn_mask, causal, rope, query)  # (B, 1, D)
+        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(
+            self.ln1(x), attn_mask, causal, rope, query
+        )  # (B, 1, D)
         return (x_q + self.mlp(self.ln2(x_q)))[:, 0]
 
 
@@ -473,7 +492,9 @@ class Transformer(nn.Module):
 
     def top(self, x, valid=None, causal: bool = False, query=None):
         """The last block and the final LayerNorm on `trunk`'s hidden states: (B, T, n_embd), or (B, n_embd) at `query`."""
-        return self.ln_f(self.blocks[-1](x, self.attention_mask(valid, causal), causal, self.rotary(x.shape[1], x.device), query))
+        return self.ln_f(
+            self.blocks[-1](x, self.attention_mask(valid, causal), causal, self.rotary(x.shape[1], x.device), query)
+        )
 
     def logits(self, hidden):
         return self.head(hidden)  # (B, T, num_bins)
@@ -524,7 +545,11 @@ class ModalityTransformer(nn.Module):
         D, H = cfg.n_embd, cfg.modality_head_dim
         self.core = Transformer(cfg, with_head=False)
         self.mask_emb = nn.Parameter(0.02 * torch.randn(D))
-        dims = {f"{d}_{kind}": n for d in self.domains for kind, n in (("state", DOMAINS[d].obs_dim), ("action", DOMAINS[d].act_dim))}
+        dims = {
+            f"{d}_{kind}": n
+            for d in self.domains
+            for kind, n in (("state", DOMAINS[d].obs_dim), ("action", DOMAINS[d].act_dim))
+        }
         self.encoders = nn.ModuleDict({k: nn.Linear(n, D) for k, n in dims.items()})
         self.heads = nn.ModuleDict({k: nn.Linear(D, n * H) for k, n in dims.items()})
         self.bin_head = nn.Linear(H, cfg.num_bins)
@@ -569,13 +594,23 @@ class ModalityTransformer(nn.Module):
         for name, rows in self._domain_rows(batch):
             spec = DOMAINS[name]
             h, steps, pred = hidden[rows], batch["steps"][rows], predicted[rows]
-            for kind, first, dim, slots in (("state", 0, spec.obs_dim, slice(1, None, 2)), ("action", spec.obs_dim, spec.act_dim, slice(2, None, 2))):
+            for kind, first, dim, slots in (
+                ("state", 0, spec.obs_dim, slice(1, None, 2)),
+                ("action", spec.obs_dim, spec.act_dim, slice(2, None, 2)),
+            ):
                 sel = pred[:, slots]  # (b, slots)
                 feats = self.heads[f"{name}_{kind}"](h[:, slots][sel]).view(-1, dim, self.cfg.modality_head_dim)
                 logits = self.bin_head(F.gelu(feats))  # (m, dim, bins)
                 targets = steps[:, : sel.shape[1], first : first + dim][sel]  # (m, dim)
                 comps = (first + 1 + torch.arange(dim, device=targets.device)).expand_as(targets)
-                out.append((logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), comps.reshape(-1), torch.full_like(targets.reshape(-1), spec.index)))
+                out.append(
+                    (
+                        logits.reshape(-1, logits.shape[-1]),
+                        targets.reshape(-1),
+                        comps.reshape(-1),
+                        torch.full_like(targets.reshape(-1), spec.index),
+                    )
+                )
         return tuple(torch.cat(parts) for parts in zip(*out))
 
 
@@ -584,7 +619,10 @@ def model_from_checkpoint(ckpt: dict) -> nn.Module:
     describes itself: objective, tokenization and attention ('causal' or 'bidirectional'), which the downstream scripts read."""
     if "attention" not in ckpt:  # written before checkpoints carried it: the attention its script used then
         ckpt["attention"] = "causal" if ckpt["objective"] == "c-gpt" else "bidirectional"
-        print(f"notice: this {ckpt['objective']} checkpoint does not say its attention; taken as {ckpt['attention']}, as its script pre-trained it", file=sys.stderr)
+        print(
+            f"notice: this {ckpt['objective']} checkpoint does not say its attention; taken as {ckpt['attention']}, as its script pre-trained it",
+            file=sys.stderr,
+        )
     cfg = TransformerConfig(**ckpt["model_config"])
     model = ModalityTransformer(cfg, list(ckpt["domains"])) if ckpt["tokenization"] == "modality" else Transformer(cfg)
     model.load_state_dict(ckpt["model"])

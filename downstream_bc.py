@@ -159,12 +159,22 @@ def check_args(args: Args):
     variants = [v for _, v, _, _ in evaluation_settings(args)]
     if args.capture_video and (unknown := [v for v in args.video_settings if v not in variants]):
         raise SystemExit(f"error: --video-settings {unknown[0]!r} is not evaluated in this run; valid: {', '.join(variants)}")
-    if args.load_model and (missing := [s for s in range(args.seed, args.seed + args.seeds) if not os.path.exists(os.path.join(args.load_model, f"policy_seed{s}.pt"))]):
-        raise SystemExit(f"error: --load-model {args.load_model}: no policy_seed{missing[0]}.pt there (was it run with --save-model and these seeds?)")
+    if args.load_model and (
+        missing := [
+            s
+            for s in range(args.seed, args.seed + args.seeds)
+            if not os.path.exists(os.path.join(args.load_model, f"policy_seed{s}.pt"))
+        ]
+    ):
+        raise SystemExit(
+            f"error: --load-model {args.load_model}: no policy_seed{missing[0]}.pt there (was it run with --save-model and these seeds?)"
+        )
     if args.domain not in common.DOMAINS:
         raise SystemExit(f"error: unknown domain {args.domain!r}; valid: {', '.join(common.DOMAINS)}")
     if not 0 <= args.num_sensors <= common.DOMAINS[args.domain].obs_dim:
-        raise SystemExit(f"error: --num-sensors {args.num_sensors} is out of range for {args.domain} (0..{common.DOMAINS[args.domain].obs_dim})")
+        raise SystemExit(
+            f"error: --num-sensors {args.num_sensors} is out of range for {args.domain} (0..{common.DOMAINS[args.domain].obs_dim})"
+        )
     if any(g <= 0 for g in args.gravities):
         raise SystemExit(f"error: gravity multipliers must be positive, got {args.gravities}")
     for name in ("seeds", "num_steps", "batch_size", "num_eval_envs", "episode_length", "save_interval"):
@@ -252,7 +262,9 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int, chunk
         out = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(split, (gravity, *xs)))
         return jax.tree.map(lambda x: x.reshape(n * C, *x.shape[2:])[:E], out)
 
-    def at(g):  # the env under gravity g, as Brax's DomainRandomizationVmapWrapper sets it (sys.opt.gravity: mjx; sys.gravity: the rest)
+    def at(
+        g,
+    ):  # the env under gravity g, as Brax's DomainRandomizationVmapWrapper sets it (sys.opt.gravity: mjx; sys.gravity: the rest)
         base.unwrapped.sys = sys0.tree_replace({"opt.gravity": g}).replace(gravity=g)
         return base
 
@@ -274,7 +286,21 @@ def make_eval_env(spec, backend: str, gravity_scales, episode_length: int, chunk
 
 
 @torch.no_grad()
-def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, tokenizer, windows, device, record=(), fill=0.0, mask_failed=False):
+def rollout(
+    policy,
+    env_reset,
+    env_step,
+    keep,
+    seed: int,
+    horizon: int,
+    spec,
+    tokenizer,
+    windows,
+    device,
+    record=(),
+    fill=0.0,
+    mask_failed=False,
+):
     """Returns (E,) of one episode per env, early termination respected. Each env keeps its own token
     history, windowed by `windows` exactly as in training (`windows` None: the policy reads raw obs).
     A failed sensor (`keep` 0) reads `fill` (0, or (K,) dataset means), or its token is MASK (`mask_failed`) at every step.
@@ -290,7 +316,9 @@ def rollout(policy, env_reset, env_step, keep, seed: int, horizon: int, spec, to
     for t in tqdm(range(horizon), desc=f"rollout seed {seed}, {E} envs", leave=False):
         for e in [e for e in record if alive[e]]:
             trajectories[e].append((np.asarray(state.pipeline_state.q[e]), np.asarray(state.pipeline_state.qd[e])))
-        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(fill, device=device)  # (E, K), failed sensors read `fill`
+        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(
+            fill, device=device
+        )  # (E, K), failed sensors read `fill`
         rows = torch.arange(E, device=device) * horizon + t
         observed = tokenizer.encode(o, "observations")
         history[rows, : spec.obs_dim] = torch.where(keep > 0, observed, tokenizer.mask_token) if mask_failed else observed
@@ -314,8 +342,10 @@ def renderer_check():
 
         mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 240, 320).close()
     except Exception as e:  # noqa: BLE001 - whatever the GL back-end raised
-        raise SystemExit(f"error: --capture-video cannot start MuJoCo's renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
-                         "on Debian/Ubuntu install EGL with `apt-get install libegl1 libgl1-mesa-dri`, or set MUJOCO_GL=osmesa (libosmesa6)")
+        raise SystemExit(
+            f"error: --capture-video cannot start MuJoCo's renderer (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
+            "on Debian/Ubuntu install EGL with `apt-get install libegl1 libgl1-mesa-dri`, or set MUJOCO_GL=osmesa (libosmesa6)"
+        )
 
 
 def render_video(mj_model, trajectory, path: str, fps: float, height: int = 240, width: int = 320):
@@ -342,7 +372,9 @@ class Policy(nn.Module):
     def __init__(self, encoder, args: Args, spec, obs_mean, obs_std, causal: bool, tokenizer=None):
         super().__init__()
         self.encoder, self.causal = encoder, causal
-        self.bins = tokenizer if encoder is None and args.mlp_input == "bins" else None  # the MLP on the tokenizer's resolution
+        self.bins = (
+            tokenizer if encoder is None and args.mlp_input == "bins" else None
+        )  # the MLP on the tokenizer's resolution
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
         if encoder is None:
@@ -364,7 +396,9 @@ class Policy(nn.Module):
             return self.encoder.top(trunk, window["valid"], self.causal, window["length"] - 1)
         if isinstance(self.encoder, common.ModalityTransformer):
             return self.encoder(window, query=window["length"] - 1)
-        return self.encoder(window["tokens"], window["components"], window["valid"], causal=self.causal, query=window["length"] - 1)
+        return self.encoder(
+            window["tokens"], window["components"], window["valid"], causal=self.causal, query=window["length"] - 1
+        )
 
     def forward(self, window=None, obs=None, features=None, trunk=None):
         if self.encoder is None:
@@ -378,8 +412,12 @@ def dataset_representations(policy, windows, num_steps: int, device, batch_size:
     """(num_steps, D) T(s_t) of every dataset step t on the CPU, for a frozen transformer; `windows(ends)`
     cuts the training windows that end at the steps `ends`."""
     ends = torch.arange(num_steps).split(batch_size)
-    return torch.cat([policy.representation({k: v.to(device) for k, v in windows(e).items()}).float().cpu()
-                      for e in tqdm(ends, desc="caching T(s) of the dataset", leave=False)])
+    return torch.cat(
+        [
+            policy.representation({k: v.to(device) for k, v in windows(e).items()}).float().cpu()
+            for e in tqdm(ends, desc="caching T(s) of the dataset", leave=False)
+        ]
+    )
 
 
 @torch.no_grad()
@@ -405,7 +443,9 @@ if __name__ == "__main__":
     if ckpt is not None:
         tokenizer = common.Tokenizer(**ckpt["tokenizer"])
         if args.domain not in ckpt["domains"]:
-            raise SystemExit(f"error: {args.domain} is not in the checkpoint, which was trained on {', '.join(ckpt['domains'])}")
+            raise SystemExit(
+                f"error: {args.domain} is not in the checkpoint, which was trained on {', '.join(ckpt['domains'])}"
+            )
     path = os.path.join(args.data_dir, f"{args.domain}.npz")
     try:
         with np.load(path) as f:
@@ -417,22 +457,37 @@ if __name__ == "__main__":
     expert, random_return, zero_return = meta["expert_return"], meta["random_return"], meta.get("zero_action_return")
     best = max(r for r in (random_return, zero_return) if r is not None)
     if expert < best + max(100.0, 0.5 * abs(best)):  # collect_sac.py's clearly_above
-        print(f"warning: {path}: the expert return {expert:.0f} is not clearly above the random ({random_return:.0f}) and zero-action "
-              f"({'unknown' if zero_return is None else f'{zero_return:.0f}'}) returns; normalised scores of this dataset say little", file=sys.stderr)
+        print(
+            f"warning: {path}: the expert return {expert:.0f} is not clearly above the random ({random_return:.0f}) and zero-action "
+            f"({'unknown' if zero_return is None else f'{zero_return:.0f}'}) returns; normalised scores of this dataset say little",
+            file=sys.stderr,
+        )
     tokens = torch.from_numpy(common.step_tokens(tokenizer, obs, act))
     episode_start = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
     # held-out episodes: the checkpoint's validation split (pre-training never saw them), else the same rule as pre-training's
     first = np.flatnonzero(starts)
-    val_episodes = ckpt["val_episodes"][args.domain] if ckpt else np.sort(np.random.default_rng(0).permutation(len(first))[: max(1, round(0.1 * len(first)))])
+    val_episodes = (
+        ckpt["val_episodes"][args.domain]
+        if ckpt
+        else np.sort(np.random.default_rng(0).permutation(len(first))[: max(1, round(0.1 * len(first)))])
+    )
     held_out = np.isin(episode_start.numpy(), first[val_episodes])
     train_steps = torch.from_numpy(np.flatnonzero(~held_out))
-    val_steps = torch.from_numpy(np.sort(np.random.default_rng(1).choice(np.flatnonzero(held_out), min(args.val_samples, int(held_out.sum())), replace=False)))
+    val_steps = torch.from_numpy(
+        np.sort(
+            np.random.default_rng(1).choice(
+                np.flatnonzero(held_out), min(args.val_samples, int(held_out.sum())), replace=False
+            )
+        )
+    )
     obs_mean, obs_std = obs.mean(0), obs.std(0) + 1e-3  # CORL's normalisation, for the MLP baseline
     modality = ckpt is not None and ckpt["tokenization"] == "modality"
     if args.sensor_value not in ("zero", "mean", "mask"):
         raise SystemExit(f"error: unknown --sensor-value {args.sensor_value!r}; valid: zero, mean, mask")
     if args.sensor_value == "mask" and (modality or args.baseline == "mlp"):
-        raise SystemExit(f"error: --sensor-value mask needs a component-level checkpoint (the {'modality level has no MASK token per sensor' if modality else 'raw MLP reads no tokens'}); use zero or mean")
+        raise SystemExit(
+            f"error: --sensor-value mask needs a component-level checkpoint (the {'modality level has no MASK token per sensor' if modality else 'raw MLP reads no tokens'}); use zero or mean"
+        )
     fill = torch.as_tensor(obs_mean, dtype=torch.float32) if args.sensor_value == "mean" else 0.0  # what a failed sensor reads
     if args.past_actions == "mask" and (modality or args.baseline == "mlp"):
         raise SystemExit("error: --past-actions mask needs a component-level checkpoint (the raw MLP reads no past actions)")
@@ -455,20 +510,30 @@ if __name__ == "__main__":
             return {"features": features[ends].to(device)}
         if trunk_cache is not None:
             w = windows(tokens, episode_start, ends)
-            return {"window": {"valid": w["valid"].to(device), "length": w["length"].to(device)}, "trunk": trunk_cache[ends].to(device)}
+            return {
+                "window": {"valid": w["valid"].to(device), "length": w["length"].to(device)},
+                "trunk": trunk_cache[ends].to(device),
+            }
         return {"window": {k: v.to(device) for k, v in windows(tokens, episode_start, ends).items()}}
 
     @torch.no_grad()
     def held_out_error(policy):  # open loop: the policy's actions against the dataset's on held-out steps
         policy.eval()
-        err = torch.cat([((policy(**inputs(e)) - torch.from_numpy(act[e.numpy()]).to(device)) ** 2).mean(1).float().cpu() for e in val_steps.split(256)])
+        err = torch.cat(
+            [
+                ((policy(**inputs(e)) - torch.from_numpy(act[e.numpy()]).to(device)) ** 2).mean(1).float().cpu()
+                for e in val_steps.split(256)
+            ]
+        )
         policy.train()
         return float(err.mean())
 
     sampled = torch.zeros(len(obs), dtype=torch.bool)
     sampled[val_steps] = True
     val_episodes_first = torch.unique(episode_start[val_steps])  # (E,) first steps of the held-out episodes sampled
-    val_horizon = torch.stack([val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first])  # (E,) up to the last sampled step
+    val_horizon = torch.stack(
+        [val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first]
+    )  # (E,) up to the last sampled step
 
     @torch.no_grad()
     def own_action_error(policy):  # the same held-out steps, each window's past actions the policy's own, as in a rollout
@@ -486,16 +551,25 @@ if __name__ == "__main__":
             a = policy(window=windows(history, first_row, rows))
             history[rows, spec.obs_dim :] = tokenizer.encode(a, "actions")  # the policy's actions
             chosen = sampled[at]
-            errors.append(((a[chosen.to(device)] - torch.from_numpy(act[at[chosen].numpy()]).to(device)) ** 2).mean(1).float().cpu())
+            errors.append(
+                ((a[chosen.to(device)] - torch.from_numpy(act[at[chosen].numpy()]).to(device)) ** 2).mean(1).float().cpu()
+            )
         policy.train()
         return float(torch.cat(errors).mean())
 
     # probing freezes the transformer: compute T(s) once per dataset step when that is cheaper than per batch
-    cache = (args.baseline == "random" or args.baseline == "none" and args.finetune == "probe") and len(obs) < args.num_steps * args.batch_size
+    cache = (args.baseline == "random" or args.baseline == "none" and args.finetune == "probe") and len(
+        obs
+    ) < args.num_steps * args.batch_size
     features = None
     # last-layer fine-tuning freezes every block but the last: cache the hidden states entering it, where they fit in memory
-    cache_trunk = (args.baseline == "none" and args.finetune == "last-layer" and not modality and len(obs) < args.num_steps * args.batch_size
-                   and len(obs) * ckpt["model_config"]["context_len"] * ckpt["model_config"]["n_embd"] * 4 <= args.cache_gb * 2**30)
+    cache_trunk = (
+        args.baseline == "none"
+        and args.finetune == "last-layer"
+        and not modality
+        and len(obs) < args.num_steps * args.batch_size
+        and len(obs) * ckpt["model_config"]["context_len"] * ckpt["model_config"]["n_embd"] * 4 <= args.cache_gb * 2**30
+    )
     trunk_cache = None
 
     run_name = f"{args.domain}__{args.exp_name}__{args.baseline if args.baseline != 'none' else ckpt['objective'] + '-' + args.finetune}__{args.seed}__{int(time.time())}"
@@ -507,8 +581,12 @@ if __name__ == "__main__":
             config = json.load(f)
         now, default = json.loads(json.dumps(asdict(args))), json.loads(json.dumps(asdict(Args())))
         # an option the run's config lacks came after it: the run had its default (a new option defaults to the old behaviour)
-        if differ := [k for k in now if k not in ("resume", "wandb_mode", "env_chunk") and config["args"].get(k, default[k]) != now[k]]:
-            raise SystemExit(f"error: --resume {run_dir}: this command differs from that run's in {', '.join('--' + k.replace('_', '-') for k in differ)}")
+        if differ := [
+            k for k in now if k not in ("resume", "wandb_mode", "env_chunk") and config["args"].get(k, default[k]) != now[k]
+        ]:
+            raise SystemExit(
+                f"error: --resume {run_dir}: this command differs from that run's in {', '.join('--' + k.replace('_', '-') for k in differ)}"
+            )
         wandb_id = config["wandb_id"]
     video_env = None
     if args.capture_video:  # before anything is written: a clear error where no renderer can start
@@ -519,21 +597,40 @@ if __name__ == "__main__":
     os.makedirs(run_dir, exist_ok=True)
     if not args.resume:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({"args": asdict(args), "run_name": run_name, "wandb_id": wandb_id, "command": " ".join(sys.argv)}, f, indent=2)
+            json.dump(
+                {"args": asdict(args), "run_name": run_name, "wandb_id": wandb_id, "command": " ".join(sys.argv)}, f, indent=2
+            )
     import wandb
 
-    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=asdict(args), dir=run_dir,
-               id=wandb_id, resume="allow")
+    wandb.init(
+        project=args.wandb_project,
+        entity=args.wandb_entity,
+        mode=args.wandb_mode,
+        name=run_name,
+        config=asdict(args),
+        dir=run_dir,
+        id=wandb_id,
+        resume="allow",
+    )
 
     # one batched environment for every evaluation setting: per-env gravity, per-env zeroed sensor
     settings = evaluation_settings(args)
     N, S = args.num_eval_envs, len(settings)
     backend = meta.get("backend", "positional")  # the dynamics the data was collected with
-    env_reset, env_step = make_eval_env(spec, backend, np.repeat([g for _, _, g, _ in settings], N), args.episode_length,
-                                        args.env_chunk if backend == "mjx" else 0)
+    env_reset, env_step = make_eval_env(
+        spec,
+        backend,
+        np.repeat([g for _, _, g, _ in settings], N),
+        args.episode_length,
+        args.env_chunk if backend == "mjx" else 0,
+    )
     keep = sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim).to(device)
 
-    scores, curves, own = [], {}, {}  # curves[seed]: [step, training loss, held-out action MSE]; own[seed]: that MSE with the policy's own past actions
+    scores, curves, own = (
+        [],
+        {},
+        {},
+    )  # curves[seed]: [step, training loss, held-out action MSE]; own[seed]: that MSE with the policy's own past actions
     for run in range(args.seeds):
         seed = args.seed + run
         seed_path, training_path = os.path.join(run_dir, f"seed{seed}.json"), os.path.join(run_dir, f"training_seed{seed}.pt")
@@ -560,10 +657,14 @@ if __name__ == "__main__":
             trunk_cache = dataset_trunk(policy.eval(), lambda ends: windows(tokens, episode_start, ends), len(obs), device)
         if encoder is not None:
             core = encoder.core if modality else encoder
-            trains = {"probe": [], "last-layer": [core.blocks[-1]], "full": [encoder]}[{"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune)]
+            trains = {"probe": [], "last-layer": [core.blocks[-1]], "full": [encoder]}[
+                {"scratch": "full", "random": "probe"}.get(args.baseline, args.finetune)
+            ]
             for p in encoder.parameters():
                 p.requires_grad_(False)
-            for m in (m for part in trains for m in part.modules()):  # what trains gets its gradients, and the dropout asked for
+            for m in (
+                m for part in trains for m in part.modules()
+            ):  # what trains gets its gradients, and the dropout asked for
                 for p in m.parameters(recurse=False):
                     p.requires_grad_(True)
                 if isinstance(m, nn.Dropout):
@@ -574,7 +675,11 @@ if __name__ == "__main__":
         trained = [p for p in policy.parameters() if p.requires_grad]  # clipped together, listed once
         optimizer = torch.optim.AdamW(param_groups(policy, args), betas=args.adam_betas)
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, args))
-        state = {"policy": policy, "optimizer": optimizer, "schedule": schedule}  # what a checkpoint of the seed in training holds
+        state = {
+            "policy": policy,
+            "optimizer": optimizer,
+            "schedule": schedule,
+        }  # what a checkpoint of the seed in training holds
         start = 0
         if os.path.exists(training_path):  # interrupted in training: go on from its last checkpoint
             saved = torch.load(training_path, map_location=device, weights_only=False)
@@ -605,8 +710,16 @@ if __name__ == "__main__":
                 curves[seed].append([step + 1, loss.item(), held_out_error(policy)])
                 wandb.log({f"seed{seed}/held_out_mse": curves[seed][-1][2]}, step=run * args.num_steps + step)
             if (step + 1) % args.save_interval == 0 and step + 1 < args.num_steps:
-                torch.save({k: v.state_dict() for k, v in state.items()} | {"step": step + 1, "curve": curves[seed], "generator": gen.get_state(),
-                                                                           "torch_rng": torch.get_rng_state()}, training_path + ".tmp")
+                torch.save(
+                    {k: v.state_dict() for k, v in state.items()}
+                    | {
+                        "step": step + 1,
+                        "curve": curves[seed],
+                        "generator": gen.get_state(),
+                        "torch_rng": torch.get_rng_state(),
+                    },
+                    training_path + ".tmp",
+                )
                 os.replace(training_path + ".tmp", training_path)  # atomic: an interruption leaves the previous checkpoint
 
         own[seed] = own_action_error(policy)
@@ -614,9 +727,26 @@ if __name__ == "__main__":
         if args.save_model:
             torch.save(policy.state_dict(), os.path.join(run_dir, f"policy_seed{seed}.pt"))
         policy.eval()
-        record = [i * N for i, (_, variant, _, _) in enumerate(settings) if variant in args.video_settings] if args.capture_video else []
-        returns = rollout(policy, env_reset, env_step, keep, seed, args.episode_length, spec, tokenizer, None if args.baseline == "mlp" else windows, device,
-                          record=record, fill=fill, mask_failed=args.sensor_value == "mask")
+        record = (
+            [i * N for i, (_, variant, _, _) in enumerate(settings) if variant in args.video_settings]
+            if args.capture_video
+            else []
+        )
+        returns = rollout(
+            policy,
+            env_reset,
+            env_step,
+            keep,
+            seed,
+            args.episode_length,
+            spec,
+            tokenizer,
+            None if args.baseline == "mlp" else windows,
+            device,
+            record=record,
+            fill=fill,
+            mask_failed=args.sensor_value == "mask",
+        )
         returns, trajectories = returns if record else (returns, {})
         returns = returns.view(S, N).cpu().numpy()
         for e, trajectory in trajectories.items():  # the first env of each rendered setting
@@ -628,8 +758,17 @@ if __name__ == "__main__":
         seed_scores = []
         for (task, variant, _, _), r in zip(settings, returns):
             score = normalised_score(r, random_return, expert)
-            seed_scores.append({"task": task, "variant": variant, "seed": seed, "return": float(r.mean()), "score": float(score.mean()),
-                                "held_out_mse": curves[seed][-1][2], "held_out_mse_own_actions": own[seed]})
+            seed_scores.append(
+                {
+                    "task": task,
+                    "variant": variant,
+                    "seed": seed,
+                    "return": float(r.mean()),
+                    "score": float(score.mean()),
+                    "held_out_mse": curves[seed][-1][2],
+                    "held_out_mse_own_actions": own[seed],
+                }
+            )
             wandb.summary[f"{task}/{variant}/seed{seed}/score"] = float(score.mean())
         scores += seed_scores
         with open(seed_path + ".tmp", "w") as f:
@@ -642,10 +781,27 @@ if __name__ == "__main__":
     references = {}
     for ref, action in (("zero_action", np.zeros(spec.act_dim)), ("dataset_mean_action", act.mean(0))):
         const = torch.as_tensor(action, dtype=torch.float32, device=device)
-        r = rollout(lambda obs: const.expand(len(obs), -1), env_reset, env_step, keep, args.seed, args.episode_length, spec, tokenizer, None,
-                    device).view(S, N).cpu().numpy()
-        references[ref] = {f"{task}/{variant}": {"return": float(x.mean()), "score": float(normalised_score(x, random_return, expert).mean())}
-                           for (task, variant, _, _), x in zip(settings, r)}
+        r = (
+            rollout(
+                lambda obs: const.expand(len(obs), -1),
+                env_reset,
+                env_step,
+                keep,
+                args.seed,
+                args.episode_length,
+                spec,
+                tokenizer,
+                None,
+                device,
+            )
+            .view(S, N)
+            .cpu()
+            .numpy()
+        )
+        references[ref] = {
+            f"{task}/{variant}": {"return": float(x.mean()), "score": float(normalised_score(x, random_return, expert).mean())}
+            for (task, variant, _, _), x in zip(settings, r)
+        }
         wandb.summary[f"references/{ref}/standard"] = references[ref]["standard/standard"]["score"]
 
     # IQM with 95% stratified bootstrap intervals over seeds and variants (rliable)
@@ -655,25 +811,61 @@ if __name__ == "__main__":
     table = {}
     for task in dict.fromkeys(s[0] for s in settings):
         variants = list(dict.fromkeys(s["variant"] for s in scores if s["task"] == task))
-        matrix = np.array([[next(s["score"] for s in scores if s["task"] == task and s["variant"] == v and s["seed"] == args.seed + i)
-                            for v in variants] for i in range(args.seeds)])  # (seeds, variants)
+        matrix = np.array(
+            [
+                [
+                    next(s["score"] for s in scores if s["task"] == task and s["variant"] == v and s["seed"] == args.seed + i)
+                    for v in variants
+                ]
+                for i in range(args.seeds)
+            ]
+        )  # (seeds, variants)
         np.random.seed(args.seed)  # rliable's stratified bootstrap draws from numpy's global generator
-        point, interval = rly.get_interval_estimates({task: matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=args.bootstrap_reps)
-        table[task] = {"iqm": float(point[task][0]), "ci_low": float(interval[task][0, 0]), "ci_high": float(interval[task][1, 0]), "variants": len(variants)}
+        point, interval = rly.get_interval_estimates(
+            {task: matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=args.bootstrap_reps
+        )
+        table[task] = {
+            "iqm": float(point[task][0]),
+            "ci_low": float(interval[task][0, 0]),
+            "ci_high": float(interval[task][1, 0]),
+            "variants": len(variants),
+        }
         wandb.summary[f"{task}/iqm"] = table[task]["iqm"]
-    print(f"\n{args.domain}, {'BC on ' + ckpt['objective'] + ' (' + args.finetune + ')' if args.baseline == 'none' else args.baseline + ' baseline'}:")
+    print(
+        f"\n{args.domain}, {'BC on ' + ckpt['objective'] + ' (' + args.finetune + ')' if args.baseline == 'none' else args.baseline + ' baseline'}:"
+    )
     print(f"{'task':<18}{'IQM':>8}  95% CI            variants")
     for task, r in table.items():
         print(f"{task:<18}{r['iqm']:>8.3f}  [{r['ci_low']:.3f}, {r['ci_high']:.3f}]  {r['variants']}")
-    print("references, standard task: " + ", ".join(f"{ref} {v['standard/standard']['score']:.3f}" for ref, v in references.items()))
-    print(f"held-out action MSE (open loop), mean over seeds: {np.mean([c[-1][2] for c in curves.values()]):.4f} with the dataset's past actions, "
-          f"{np.mean(list(own.values())):.4f} with the policy's own")
-    out = {"args": asdict(args), "algorithm": "bc", "domain": args.domain, "baseline": args.baseline, "finetune": args.finetune,
-           "objective": ckpt["objective"] if ckpt else None, "tokenization": ckpt["tokenization"] if ckpt else None,
-           "attention": ckpt["attention"] if ckpt else None,
-           "pretrain_domains": list(ckpt["domains"]) if ckpt else None, "expert_return": expert, "random_return": random_return, "zero_action_return": zero_return,
-           "dataset_mean_return": meta.get("dataset_mean_return"), "references": references, "scores": scores, "held_out_curves": curves,
-           "held_out_mse_own_actions": own, "iqm": table, "command": " ".join(sys.argv)}
+    print(
+        "references, standard task: "
+        + ", ".join(f"{ref} {v['standard/standard']['score']:.3f}" for ref, v in references.items())
+    )
+    print(
+        f"held-out action MSE (open loop), mean over seeds: {np.mean([c[-1][2] for c in curves.values()]):.4f} with the dataset's past actions, "
+        f"{np.mean(list(own.values())):.4f} with the policy's own"
+    )
+    out = {
+        "args": asdict(args),
+        "algorithm": "bc",
+        "domain": args.domain,
+        "baseline": args.baseline,
+        "finetune": args.finetune,
+        "objective": ckpt["objective"] if ckpt else None,
+        "tokenization": ckpt["tokenization"] if ckpt else None,
+        "attention": ckpt["attention"] if ckpt else None,
+        "pretrain_domains": list(ckpt["domains"]) if ckpt else None,
+        "expert_return": expert,
+        "random_return": random_return,
+        "zero_action_return": zero_return,
+        "dataset_mean_return": meta.get("dataset_mean_return"),
+        "references": references,
+        "scores": scores,
+        "held_out_curves": curves,
+        "held_out_mse_own_actions": own,
+        "iqm": table,
+        "command": " ".join(sys.argv),
+    }
     with open(os.path.join(run_dir, "scores.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)
     os.replace(os.path.join(run_dir, "scores.json.tmp"), os.path.join(run_dir, "scores.json"))

@@ -45,20 +45,37 @@ def episodes(path: str, domain: str):
     spec = common.DOMAINS[domain]
     try:
         with np.load(path) as f:
-            data = {k: f[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts", "episode_starts", "final_observations")}
+            data = {
+                k: f[k]
+                for k in (
+                    "observations",
+                    "actions",
+                    "rewards",
+                    "terminals",
+                    "timeouts",
+                    "episode_starts",
+                    "final_observations",
+                )
+            }
             meta = json.loads(str(f["metadata"]))
     except Exception as e:
         raise SystemExit(f"error: cannot read dataset {path}: {type(e).__name__}: {e}")
     n = len(data["rewards"])
     if data["observations"].shape != (n, spec.obs_dim) or data["actions"].shape != (n, spec.act_dim):
-        raise SystemExit(f"error: {path}: observations {data['observations'].shape} and actions {data['actions'].shape} do not match "
-                         f"{domain} ({n} x {spec.obs_dim}, {n} x {spec.act_dim})")
+        raise SystemExit(
+            f"error: {path}: observations {data['observations'].shape} and actions {data['actions'].shape} do not match "
+            f"{domain} ({n} x {spec.obs_dim}, {n} x {spec.act_dim})"
+        )
     starts = np.flatnonzero(data["episode_starts"])
     ends = np.flatnonzero(data["terminals"] | data["timeouts"])
     if n == 0 or len(starts) != len(ends) or starts[0] != 0 or not np.array_equal(ends + 1, np.append(starts[1:], n)):
-        raise SystemExit(f"error: {path}: episode starts and ends do not pair up (each episode must end by termination or time limit)")
+        raise SystemExit(
+            f"error: {path}: episode starts and ends do not pair up (each episode must end by termination or time limit)"
+        )
     if data["final_observations"].shape != (len(starts), spec.obs_dim):
-        raise SystemExit(f"error: {path}: final_observations {data['final_observations'].shape} does not match {len(starts)} episodes")
+        raise SystemExit(
+            f"error: {path}: final_observations {data['final_observations'].shape} does not match {len(starts)} episodes"
+        )
     return data, meta, list(zip(starts, ends + 1))
 
 
@@ -92,30 +109,48 @@ if __name__ == "__main__":
     for d in domains:
         spec = common.DOMAINS[d]
         data, meta, spans = episodes(os.path.join(args.data_dir, f"{d}.npz"), d)
-        buffers = [EpisodeBuffer(id=i, observations=np.concatenate([data["observations"][s:e], data["final_observations"][i : i + 1]]),
-                                 actions=data["actions"][s:e], rewards=data["rewards"][s:e], terminations=data["terminals"][s:e],
-                                 truncations=data["timeouts"][s:e])
-                   for i, (s, e) in enumerate(tqdm(spans, desc=f"{d} episodes", leave=False))]
+        buffers = [
+            EpisodeBuffer(
+                id=i,
+                observations=np.concatenate([data["observations"][s:e], data["final_observations"][i : i + 1]]),
+                actions=data["actions"][s:e],
+                rewards=data["rewards"][s:e],
+                terminations=data["terminals"][s:e],
+                truncations=data["timeouts"][s:e],
+            )
+            for i, (s, e) in enumerate(tqdm(spans, desc=f"{d} episodes", leave=False))
+        ]
         # build in a scratch root beside the real one, then move the finished dataset in: no half-written dataset is ever in root
         scratch = tempfile.mkdtemp(prefix=".minari-export-", dir=os.path.dirname(root))
         try:
             os.environ["MINARI_DATASETS_PATH"] = scratch
-            warnings.filterwarnings("ignore", message=".*(eval_env|env_spec).*", category=UserWarning)  # no Gymnasium env: Brax
+            warnings.filterwarnings(
+                "ignore", message=".*(eval_env|env_spec).*", category=UserWarning
+            )  # no Gymnasium env: Brax
             minari.create_dataset_from_buffers(
-                dataset_id=ids[d], buffer=buffers, algorithm_name="SAC (collect_sac.py)", code_permalink="collect_sac.py",
-                author={"PASTA reference implementation"}, author_email={"-"},
+                dataset_id=ids[d],
+                buffer=buffers,
+                algorithm_name="SAC (collect_sac.py)",
+                code_permalink="collect_sac.py",
+                author={"PASTA reference implementation"},
+                author_email={"-"},
                 observation_space=gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32),
                 action_space=gym.spaces.Box(-1.0, 1.0, (spec.act_dim,), np.float32),
                 description=f"PASTA's {d} dataset: {len(meta['seeds'])} SAC agents on Brax {meta['brax_version']} ({meta['backend']} backend), "
-                            f"the latest {meta['keep_fraction']:.0%} of each agent's {meta['steps_per_agent']:,} steps. Reference scores: "
-                            f"random {meta['random_return']:.1f}, expert {meta['expert_return']:.1f}, zero action "
-                            f"{meta.get('zero_action_return', float('nan')):.1f}.",
-                requirements=[f"brax=={meta['brax_version']}", f"jax=={meta['jax_version']}"])
+                f"the latest {meta['keep_fraction']:.0%} of each agent's {meta['steps_per_agent']:,} steps. Reference scores: "
+                f"random {meta['random_return']:.1f}, expert {meta['expert_return']:.1f}, zero action "
+                f"{meta.get('zero_action_return', float('nan')):.1f}.",
+                requirements=[f"brax=={meta['brax_version']}", f"jax=={meta['jax_version']}"],
+            )
             # Minari writes its reference scores only beside a Gymnasium env; set them here, and keep all of ours
-            minari.load_dataset(ids[d]).storage.update_metadata({
-                "ref_min_score": float(meta["random_return"]), "ref_max_score": float(meta["expert_return"]),
-                "num_episodes_average_score": int(meta.get("num_eval_rollouts", 0)),
-                "pasta": json.dumps(meta | {"source": os.path.abspath(os.path.join(args.data_dir, f"{d}.npz"))})})
+            minari.load_dataset(ids[d]).storage.update_metadata(
+                {
+                    "ref_min_score": float(meta["random_return"]),
+                    "ref_max_score": float(meta["expert_return"]),
+                    "num_episodes_average_score": int(meta.get("num_eval_rollouts", 0)),
+                    "pasta": json.dumps(meta | {"source": os.path.abspath(os.path.join(args.data_dir, f"{d}.npz"))}),
+                }
+            )
             target, namespace = os.path.join(root, ids[d]), os.path.join(root, "pasta", d)
             os.makedirs(namespace, exist_ok=True)
             for name in os.listdir(os.path.join(scratch, "pasta", d)):  # Minari's namespace metadata, kept where present

@@ -22,7 +22,11 @@ import tyro
 
 import common
 
-OBJECTIVE, TOKENIZATION, ATTENTION = "c-bert", "component", "bidirectional"  # what the checkpoint says of itself: downstream scripts read it
+OBJECTIVE, TOKENIZATION, ATTENTION = (
+    "c-bert",
+    "component",
+    "bidirectional",
+)  # what the checkpoint says of itself: downstream scripts read it
 
 
 @dataclass
@@ -105,7 +109,9 @@ def load_datasets(args: Args, tokenizer: common.Tokenizer):
     for name in domains:
         path = os.path.join(args.data_dir, f"{name}.npz")
         if not os.path.exists(path):
-            raise SystemExit(f"error: dataset {path} not found; write it with `python collect_sac.py --domains {name} --output-dir {args.data_dir}`")
+            raise SystemExit(
+                f"error: dataset {path} not found; write it with `python collect_sac.py --domains {name} --output-dir {args.data_dir}`"
+            )
         try:
             tokens, episode_start = common.token_store(path, tokenizer, name)  # memory-mapped, tokenised once
         except ValueError as e:
@@ -116,9 +122,13 @@ def load_datasets(args: Args, tokenizer: common.Tokenizer):
         n_val = max(1, int(round(args.val_fraction * len(first))))
         val_episodes = np.sort(np.random.default_rng(0).permutation(len(first))[:n_val])
         is_val = np.isin(episode_start, first[val_episodes])
-        data[name] = dict(tokens=torch.from_numpy(tokens), episode_start=torch.from_numpy(episode_start),
-                          train_ends=torch.from_numpy(np.flatnonzero(~is_val)), val_ends=torch.from_numpy(np.flatnonzero(is_val)),
-                          val_episodes=val_episodes.tolist())
+        data[name] = dict(
+            tokens=torch.from_numpy(tokens),
+            episode_start=torch.from_numpy(episode_start),
+            train_ends=torch.from_numpy(np.flatnonzero(~is_val)),
+            val_ends=torch.from_numpy(np.flatnonzero(is_val)),
+            val_episodes=val_episodes.tolist(),
+        )
     return data
 
 
@@ -131,7 +141,11 @@ def sample_batch(data, split: str, batch_size: int, tokenizer, args: Args, gen: 
     for i, (name, d) in enumerate(data.items()):
         local = idx[(idx >= offsets[i]) & (idx < offsets[i] + sizes[i])] - offsets[i]
         if len(local):
-            parts.append(common.cut_windows(d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer, args.context_len))
+            parts.append(
+                common.cut_windows(
+                    d["tokens"], d["episode_start"], d[f"{split}_ends"][local], name, tokenizer, args.context_len
+                )
+            )
     batch = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
     return {k: v.pin_memory() for k, v in batch.items()} if torch.cuda.is_available() else batch  # async copies to the GPU
 
@@ -166,11 +180,23 @@ def objective(model, batch, progress, tokenizer, args, gen):
     """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
     inputs, chosen = bert_masks(batch, tokenizer, args, gen)
     device = next(model.parameters()).device
-    hidden = model(inputs.to(device, non_blocking=True), batch["components"].to(device, non_blocking=True), batch["valid"].to(device, non_blocking=True), causal=False)  # (B, T, D)
+    hidden = model(
+        inputs.to(device, non_blocking=True),
+        batch["components"].to(device, non_blocking=True),
+        batch["valid"].to(device, non_blocking=True),
+        causal=False,
+    )  # (B, T, D)
     domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(chosen)
     chosen_d = chosen.to(device, non_blocking=True)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    return [(head(hidden[chosen_d]), batch["tokens"][chosen].to(device, non_blocking=True), batch["components"][chosen], domain[chosen])]
+    return [
+        (
+            head(hidden[chosen_d]),
+            batch["tokens"][chosen].to(device, non_blocking=True),
+            batch["components"][chosen],
+            domain[chosen],
+        )
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -178,10 +204,18 @@ def objective(model, batch, progress, tokenizer, args, gen):
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
     ckpt = {
-        "model": model.state_dict(), "model_config": asdict(cfg), "tokenizer": asdict(tokenizer),
-        "domains": {name: asdict(common.DOMAINS[name]) for name in data}, "val_episodes": {name: d["val_episodes"] for name, d in data.items()},
-        "objective": OBJECTIVE, "tokenization": TOKENIZATION, "attention": ATTENTION, "args": asdict(args), "step": step,
-        "optimizer": optimizer.state_dict(), "wandb_id": wandb_id,
+        "model": model.state_dict(),
+        "model_config": asdict(cfg),
+        "tokenizer": asdict(tokenizer),
+        "domains": {name: asdict(common.DOMAINS[name]) for name in data},
+        "val_episodes": {name: d["val_episodes"] for name, d in data.items()},
+        "objective": OBJECTIVE,
+        "tokenization": TOKENIZATION,
+        "attention": ATTENTION,
+        "args": asdict(args),
+        "step": step,
+        "optimizer": optimizer.state_dict(),
+        "wandb_id": wandb_id,
     }
     torch.save(ckpt, path + ".tmp")
     os.replace(path + ".tmp", path)  # atomic: an interrupted save leaves the previous checkpoint
@@ -202,7 +236,9 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = torch.Generator()  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
+    gen = (
+        torch.Generator()
+    )  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
@@ -210,16 +246,28 @@ if __name__ == "__main__":
     model = common.Transformer(cfg).to(device)
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
-    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-                                  lr=args.learning_rate, betas=(0.9, 0.95), fused=device.startswith("cuda"))
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": args.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=args.learning_rate,
+        betas=(0.9, 0.95),
+        fused=device.startswith("cuda"),
+    )
     step, wandb_id = 0, None
     if args.resume:
         try:
             ckpt = torch.load(args.resume, map_location=device, weights_only=False)
         except Exception as e:
             raise SystemExit(f"error: cannot read checkpoint {args.resume}: {type(e).__name__}: {e}")
-        mismatch = [k for k, mine in (("objective", OBJECTIVE), ("tokenization", TOKENIZATION), ("model_config", asdict(cfg)),
-                                      ("domains", {n: asdict(common.DOMAINS[n]) for n in data})) if ckpt.get(k) != mine]
+        mismatch = [
+            k
+            for k, mine in (
+                ("objective", OBJECTIVE),
+                ("tokenization", TOKENIZATION),
+                ("model_config", asdict(cfg)),
+                ("domains", {n: asdict(common.DOMAINS[n]) for n in data}),
+            )
+            if ckpt.get(k) != mine
+        ]
         if mismatch:
             raise SystemExit(f"error: checkpoint {args.resume} is incompatible with this run ({', '.join(mismatch)} differ)")
         model.load_state_dict(ckpt["model"])
@@ -234,8 +282,11 @@ if __name__ == "__main__":
     if args.compile:
         model = torch.compile(model)
     if ddp:
-        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device] if device.startswith("cuda") else None,
-                                                          find_unused_parameters=TOKENIZATION == "modality")  # absent domains
+        model = torch.nn.parallel.DistributedDataParallel(
+            model,
+            device_ids=[device] if device.startswith("cuda") else None,
+            find_unused_parameters=TOKENIZATION == "modality",
+        )  # absent domains
 
     train_tokens = sum(len(d["train_ends"]) * common.DOMAINS[n].step_len for n, d in data.items())
     total_steps = args.steps or max(1, math.ceil(args.epochs * train_tokens / (args.batch_size * args.context_len)))
@@ -264,15 +315,37 @@ if __name__ == "__main__":
         import wandb
 
         wandb_id = wandb_id or uuid.uuid4().hex[:12]
-        wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, id=wandb_id,
-                   resume="allow", config=asdict(args), dir=run_dir)
+        wandb.init(
+            project=args.wandb_project,
+            entity=args.wandb_entity,
+            mode=args.wandb_mode,
+            name=run_name,
+            id=wandb_id,
+            resume="allow",
+            config=asdict(args),
+            dir=run_dir,
+        )
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({"args": asdict(args), "command": " ".join(sys.argv), "objective": OBJECTIVE, "tokenization": TOKENIZATION, "attention": ATTENTION,
-                       "parameters": raw_model.num_parameters(), "total_steps": total_steps, "world_size": world}, f, indent=2)
+            json.dump(
+                {
+                    "args": asdict(args),
+                    "command": " ".join(sys.argv),
+                    "objective": OBJECTIVE,
+                    "tokenization": TOKENIZATION,
+                    "attention": ATTENTION,
+                    "parameters": raw_model.num_parameters(),
+                    "total_steps": total_steps,
+                    "world_size": world,
+                },
+                f,
+                indent=2,
+            )
         val_loss, val_acc, marginal_ce = evaluate()
         wandb.summary["val/marginal_ce"] = marginal_ce
-        print(f"{run_name}: {raw_model.num_parameters():,} parameters, {train_tokens:,} training tokens, {total_steps} steps; "
-              f"marginal baseline validation CE {marginal_ce:.4f}")
+        print(
+            f"{run_name}: {raw_model.num_parameters():,} parameters, {train_tokens:,} training tokens, {total_steps} steps; "
+            f"marginal baseline validation CE {marginal_ce:.4f}"
+        )
     from tqdm import tqdm
 
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
@@ -287,7 +360,9 @@ if __name__ == "__main__":
             gen.manual_seed(int(np.random.SeedSequence([args.seed, rank, step]).generate_state(1)[0]))
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
-                terms = [t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])]  # an empty term is NaN
+                terms = [
+                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -300,18 +375,38 @@ if __name__ == "__main__":
             if master and (step % args.eval_interval == 0 or step == total_steps):
                 tps = tokens_since / (time.time() - t_last)  # training alone: measured before the validation pass
                 val_loss, val_acc, marginal_ce = evaluate()
-                record = {"step": step, "epoch": step * args.batch_size * args.context_len / train_tokens, "train/loss": loss.item(),
-                          "val/loss": val_loss, "val/accuracy": val_acc, "val/marginal_ce": marginal_ce, "lr": lr, "tokens_per_second": tps}
+                record = {
+                    "step": step,
+                    "epoch": step * args.batch_size * args.context_len / train_tokens,
+                    "train/loss": loss.item(),
+                    "val/loss": val_loss,
+                    "val/accuracy": val_acc,
+                    "val/marginal_ce": marginal_ce,
+                    "lr": lr,
+                    "tokens_per_second": tps,
+                }
                 wandb.log(record, step=step)
                 with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
                     f.write(json.dumps(record) + "\n")
                 pbar.set_postfix(loss=f"{record['train/loss']:.3f}", val=f"{val_loss:.3f}")
-                pbar.write(f"step {step}: train {record['train/loss']:.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s")
+                pbar.write(
+                    f"step {step}: train {record['train/loss']:.4f}  val {val_loss:.4f} (marginal {marginal_ce:.4f})  acc {val_acc:.3f}  {tps:.0f} tok/s"
+                )
                 t_last, tokens_since = time.time(), 0
             if master and (step % args.save_interval == 0 or step == total_steps):
                 save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
                 if args.keep_checkpoints:
-                    save_checkpoint(os.path.join(run_dir, f"checkpoint_{step}.pt"), raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)
+                    save_checkpoint(
+                        os.path.join(run_dir, f"checkpoint_{step}.pt"),
+                        raw_model,
+                        optimizer,
+                        cfg,
+                        tokenizer,
+                        data,
+                        args,
+                        step,
+                        wandb_id,
+                    )
     except KeyboardInterrupt:
         if master:
             save_checkpoint(ckpt_path, raw_model, optimizer, cfg, tokenizer, data, args, step, wandb_id)

@@ -32,7 +32,11 @@ def objective_colour(objective):
     """A bar's colour: the paper's six keep theirs, other objectives take the next ones (by name, stable across figures)."""
     import zlib
 
-    i = PAPER_OBJECTIVES.index(objective) if objective in PAPER_OBJECTIVES else len(PAPER_OBJECTIVES) + zlib.crc32(objective.encode()) % 4
+    i = (
+        PAPER_OBJECTIVES.index(objective)
+        if objective in PAPER_OBJECTIVES
+        else len(PAPER_OBJECTIVES) + zlib.crc32(objective.encode()) % 4
+    )
     return f"C{i}"
 
 
@@ -40,8 +44,14 @@ def objective_order(found):
     """The objectives of the runs found: the paper's six in the paper's order, then any other (a new variant's) by name."""
     found = {o for o in found if o}
     return [o for o in PAPER_OBJECTIVES if o in found] + sorted(found - set(PAPER_OBJECTIVES))
-TASKS = {"IL": ("bc", "standard"), "Off-RL": ("td3bc", "standard"), "Sensor failure": ("bc", "sensor_failure"),
-         "Dynamics change": ("bc", "dynamics_change")}
+
+
+TASKS = {
+    "IL": ("bc", "standard"),
+    "Off-RL": ("td3bc", "standard"),
+    "Sensor failure": ("bc", "sensor_failure"),
+    "Dynamics change": ("bc", "dynamics_change"),
+}
 
 
 @dataclass
@@ -100,20 +110,61 @@ def load_runs(root: str, exp_prefix: str = "", run_dirs=()):
             continue
         pre = run.get("pretrain_domains") or []
         method = {"mlp": "mlp", "scratch": "scratch", "random": "random features"}.get(run["baseline"], "pretrained")
-        method = "mlp on bins" if method == "mlp" and run.get("args", {}).get("mlp_input", "raw") != "raw" else method  # a control: in no MLP cell
+        method = (
+            "mlp on bins" if method == "mlp" and run.get("args", {}).get("mlp_input", "raw") != "raw" else method
+        )  # a control: in no MLP cell
         curves = run.get("held_out_curves", {})
+
         def row(method, task, variant, seed, score, **policy):
             a = run.get("args", {})
-            return dict(algorithm=run["algorithm"], domain=run["domain"], method=method, task=task, variant=variant, seed=seed, score=score, run=path,
-                        exp_name=a.get("exp_name", ""), checkpoint=a.get("checkpoint"), sensor_value=a.get("sensor_value", "zero"),
-                        mlp_layers=a.get("mlp_layers", 3), num_steps=a.get("num_steps"), batch_size=a.get("batch_size"),
-                        **(dict(objective=None, tokenization=None, finetune=None, multi_domain=None, held_out_mse=None, held_out_mse_own=None, curve=None,
-                                recipe=None) | policy))
+            return dict(
+                algorithm=run["algorithm"],
+                domain=run["domain"],
+                method=method,
+                task=task,
+                variant=variant,
+                seed=seed,
+                score=score,
+                run=path,
+                exp_name=a.get("exp_name", ""),
+                checkpoint=a.get("checkpoint"),
+                sensor_value=a.get("sensor_value", "zero"),
+                mlp_layers=a.get("mlp_layers", 3),
+                num_steps=a.get("num_steps"),
+                batch_size=a.get("batch_size"),
+                **(
+                    dict(
+                        objective=None,
+                        tokenization=None,
+                        finetune=None,
+                        multi_domain=None,
+                        held_out_mse=None,
+                        held_out_mse_own=None,
+                        curve=None,
+                        recipe=None,
+                    )
+                    | policy
+                ),
+            )
+
         for s in run["scores"]:
-            rows.append(row(method, s["task"], s["variant"], s["seed"], s["score"], objective=run.get("objective"), tokenization=run.get("tokenization"),
-                            finetune=run["finetune"] if method == "pretrained" else None, multi_domain=len(pre) > 1 if method == "pretrained" else None,
-                            held_out_mse=s.get("held_out_mse"), held_out_mse_own=s.get("held_out_mse_own_actions"), curve=curves.get(str(s["seed"])),
-                            recipe=recipe_label(run.get("args", {}))))
+            rows.append(
+                row(
+                    method,
+                    s["task"],
+                    s["variant"],
+                    s["seed"],
+                    s["score"],
+                    objective=run.get("objective"),
+                    tokenization=run.get("tokenization"),
+                    finetune=run["finetune"] if method == "pretrained" else None,
+                    multi_domain=len(pre) > 1 if method == "pretrained" else None,
+                    held_out_mse=s.get("held_out_mse"),
+                    held_out_mse_own=s.get("held_out_mse_own_actions"),
+                    curve=curves.get(str(s["seed"])),
+                    recipe=recipe_label(run.get("args", {})),
+                )
+            )
         # the reference policies of the run's own rollouts, a row each with the run as its "seed": every run re-measures them
         n_runs += 1
         for ref, results in run.get("references", {}).items():
@@ -130,13 +181,20 @@ def load_runs(root: str, exp_prefix: str = "", run_dirs=()):
     return rows, zeroshot
 
 
-KINDS = {"study-pretrain-budget-": "curve", "study-bc-mlp-tuning-": "mlp-tuning", "study-bc-mlp-equal-budget": "control", "study-sensor-": "sensor"}
+KINDS = {
+    "study-pretrain-budget-": "curve",
+    "study-bc-mlp-tuning-": "mlp-tuning",
+    "study-bc-mlp-equal-budget": "control",
+    "study-sensor-": "sensor",
+}
 """exp-name prefixes of study.py's runs that answer their own question: each goes to its own table, to no other table or figure"""
 
 
 def pretraining_runs(root: str, run_dirs=()):
     """[(run folder, config, metrics records)] of the pre-training runs in `run_dirs` (every one under `root` when empty)."""
-    folders = run_dirs or sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "metrics.jsonl"), recursive=True))
+    folders = run_dirs or sorted(
+        os.path.dirname(p) for p in glob.glob(os.path.join(root, "**", "metrics.jsonl"), recursive=True)
+    )
     out = []
     for run in folders:
         config, metrics = os.path.join(run, "config.json"), os.path.join(run, "metrics.jsonl")
@@ -166,11 +224,20 @@ def embedding_diagnostics(checkpoint: str):
         tok, counts = common.Tokenizer(**ckpt["tokenizer"]), np.zeros(bins)
         for d in ckpt["domains"]:
             with np.load(os.path.join(data_dir, f"{d}.npz")) as f:
-                counts += np.bincount(common.step_tokens(tok, f["observations"], f["actions"]).ravel().astype(np.int64), minlength=bins)[:bins]
+                counts += np.bincount(
+                    common.step_tokens(tok, f["observations"], f["actions"]).ravel().astype(np.int64), minlength=bins
+                )[:bins]
         usage = counts / counts.sum()
     weights = ckpt["model"]["tok_emb.weight"][:bins].float()
-    return {"bin_norm": float(weights.norm(dim=1).mean()), "init_norm": 0.02 * weights.shape[1] ** 0.5, "zero_bin": bins // 2, "adjacent": adjacent,
-            "adjacent_mean": float(adjacent.mean()), "similarity": (unit @ unit.T).numpy(), "usage": usage}
+    return {
+        "bin_norm": float(weights.norm(dim=1).mean()),
+        "init_norm": 0.02 * weights.shape[1] ** 0.5,
+        "zero_bin": bins // 2,
+        "adjacent": adjacent,
+        "adjacent_mean": float(adjacent.mean()),
+        "similarity": (unit @ unit.T).numpy(),
+        "usage": usage,
+    }
 
 
 def curve_points(pre_runs, rows, zeroshot):
@@ -191,13 +258,36 @@ def curve_points(pre_runs, rows, zeroshot):
                 for key, r in z["results"].items():
                     if key.endswith("/modality"):
                         zs.setdefault(key.split("/")[1], []).append(r["model"]["mse_mu_law"]["mean"])
-        bc = [r for r in rows if r["checkpoint"] and os.path.abspath(r["checkpoint"]) == os.path.abspath(ckpt) and r["method"] == "pretrained"
-              and r["domain"] == "hopper" and r["finetune"] == "full" and r["seed"] == 1 and r["algorithm"] == "bc" and r["sensor_value"] == "zero"]
-        bc_out = {k: float(np.mean([r["score"] for r in bc if r["task"] == k])) for k in ("standard", "sensor_failure", "dynamics_change") if any(r["task"] == k for r in bc)}
+        bc = [
+            r
+            for r in rows
+            if r["checkpoint"]
+            and os.path.abspath(r["checkpoint"]) == os.path.abspath(ckpt)
+            and r["method"] == "pretrained"
+            and r["domain"] == "hopper"
+            and r["finetune"] == "full"
+            and r["seed"] == 1
+            and r["algorithm"] == "bc"
+            and r["sensor_value"] == "zero"
+        ]
+        bc_out = {
+            k: float(np.mean([r["score"] for r in bc if r["task"] == k]))
+            for k in ("standard", "sensor_failure", "dynamics_change")
+            if any(r["task"] == k for r in bc)
+        }
         held = [r["held_out_mse"] for r in bc if r["task"] == "standard" and r["held_out_mse"] is not None]
         bc_out |= {"held_out_mse": held[0]} if held else {}
-        points.append((float(config["args"]["epochs"]), run, config["total_steps"], val[-1]["val/loss"], val[-1].get("val/marginal_ce"),
-                       {t: float(np.mean(v)) for t, v in zs.items()}, bc_out))
+        points.append(
+            (
+                float(config["args"]["epochs"]),
+                run,
+                config["total_steps"],
+                val[-1]["val/loss"],
+                val[-1].get("val/marginal_ce"),
+                {t: float(np.mean(v)) for t, v in zs.items()},
+                bc_out,
+            )
+        )
     best = {}
     for p in sorted(points, key=lambda p: (p[0], p[1])):
         best[p[0]] = p  # of two runs at one budget, the later folder
@@ -208,26 +298,39 @@ def curve_table(points, diagnostics):
     """Markdown of the pre-training budget curve, after a blank line; empty without points."""
     if not points:
         return ""
-    lines = ["", "## Pre-training budget curve: C-BERT on all four domains", "",
-             "Each budget is its own run with the study's schedule for its length (warm-up, cosine decay to 10%). Validation CE against the "
-             "marginal (each component's bin frequencies); zero-shot MSE of the modality predictions in mu-law space, mean over domains; hopper BC, "
-             "C-BERT fully fine-tuned, seed 1, the study's recipe: held-out action MSE (open loop) and closed-loop scores (16 rollouts per setting). "
-             "A doubling is flat when it lowers validation CE by under 2% and the BC held-out error by under 3%. Bin embeddings: mean norm of the "
-             "1024 value-bin embeddings (initialisation: 0.02 x sqrt(width)) and the mean cosine between adjacent bins' embeddings "
-             "(bin_embeddings.png draws both along the bins).", "",
-             "| Epochs | Steps | Val CE (marginal) | vs half | AP | FP | IP | BC held-out | vs half | BC standard | sensor failure | gravity | bin norm | adjacent cosine | flat |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## Pre-training budget curve: C-BERT on all four domains",
+        "",
+        "Each budget is its own run with the study's schedule for its length (warm-up, cosine decay to 10%). Validation CE against the "
+        "marginal (each component's bin frequencies); zero-shot MSE of the modality predictions in mu-law space, mean over domains; hopper BC, "
+        "C-BERT fully fine-tuned, seed 1, the study's recipe: held-out action MSE (open loop) and closed-loop scores (16 rollouts per setting). "
+        "A doubling is flat when it lowers validation CE by under 2% and the BC held-out error by under 3%. Bin embeddings: mean norm of the "
+        "1024 value-bin embeddings (initialisation: 0.02 x sqrt(width)) and the mean cosine between adjacent bins' embeddings "
+        "(bin_embeddings.png draws both along the bins).",
+        "",
+        "| Epochs | Steps | Val CE (marginal) | vs half | AP | FP | IP | BC held-out | vs half | BC standard | sensor failure | gravity | bin norm | adjacent cosine | flat |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     prev = {}
     for epochs, run, steps, ce, marginal, zs, bc in points:
         half = prev.get(epochs / 2)
         dce = (ce / half[3] - 1) if half else None
-        dbc = (bc["held_out_mse"] / half[6]["held_out_mse"] - 1) if half and "held_out_mse" in bc and "held_out_mse" in half[6] else None
+        dbc = (
+            (bc["held_out_mse"] / half[6]["held_out_mse"] - 1)
+            if half and "held_out_mse" in bc and "held_out_mse" in half[6]
+            else None
+        )
         flat = "—" if dce is None or dbc is None else ("yes" if dce > -0.02 and dbc > -0.03 else "no")
         d = diagnostics.get(run)
         fmt = lambda v, f="{:.4f}": "—" if v is None else f.format(v)  # noqa: E731
-        lines.append(f"| {epochs:g} | {steps} | {ce:.3f} ({fmt(marginal, '{:.3f}')}) | {fmt(dce, '{:+.1%}')} | " + " | ".join(fmt(zs.get(t)) for t in ("AP", "FP", "IP"))
-                     + f" | {fmt(bc.get('held_out_mse'))} | {fmt(dbc, '{:+.1%}')} | " + " | ".join(fmt(bc.get(k), "{:.3f}") for k in ("standard", "sensor_failure", "dynamics_change"))
-                     + f" | {fmt(d and d['bin_norm'], '{:.3f}')} | {fmt(d and d['adjacent_mean'], '{:.3f}')} | {flat} |")
+        lines.append(
+            f"| {epochs:g} | {steps} | {ce:.3f} ({fmt(marginal, '{:.3f}')}) | {fmt(dce, '{:+.1%}')} | "
+            + " | ".join(fmt(zs.get(t)) for t in ("AP", "FP", "IP"))
+            + f" | {fmt(bc.get('held_out_mse'))} | {fmt(dbc, '{:+.1%}')} | "
+            + " | ".join(fmt(bc.get(k), "{:.3f}") for k in ("standard", "sensor_failure", "dynamics_change"))
+            + f" | {fmt(d and d['bin_norm'], '{:.3f}')} | {fmt(d and d['adjacent_mean'], '{:.3f}')} | {flat} |"
+        )
         prev[epochs] = (epochs, run, steps, ce, marginal, zs, bc)
     return "\n".join(lines) + "\n"
 
@@ -237,11 +340,17 @@ def sensor_protocol_table(rows, control_rows, sensor_rows, reps, seed):
     --load-model runs), a row per policy and training budget (steps x batch): the MLP at its own budget and at the transformers' apart."""
     if not sensor_rows:
         return ""
-    lines = ["", "## Sensor failure, three ways", "",
-             "Mean expert-normalised score over the 11 sensor failures [95% CI], the same saved policies evaluated with the failed sensor "
-             "reading 0 (the paper's protocol), its dataset mean, or the MASK token (component level only) at every step of the episode; "
-             "policies by their training steps x batch.", "",
-             "| Domain | Policy | zero | mean | mask |", "| --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## Sensor failure, three ways",
+        "",
+        "Mean expert-normalised score over the 11 sensor failures [95% CI], the same saved policies evaluated with the failed sensor "
+        "reading 0 (the paper's protocol), its dataset mean, or the MASK token (component level only) at every step of the episode; "
+        "policies by their training steps x batch.",
+        "",
+        "| Domain | Policy | zero | mean | mask |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     both = select(rows + control_rows + sensor_rows, task="sensor_failure", algorithm="bc")
     for domain in DOMAINS:
         for label, group in sorted(groups_of(select(both, domain=domain)).items()):
@@ -262,16 +371,28 @@ def mlp_tuning_table(tuning_rows, reps, seed):
     """Markdown of the raw MLP's depth per domain: the standard task's score over the tuning's seeds, the held-out error; the higher mean chosen."""
     if not tuning_rows:
         return ""
-    lines = ["", "## The raw MLP's depth per domain", "",
-             "Behaviour cloning, 20000 steps of batch 256, the standard task, 16 rollouts per seed: mean score [95% CI] and held-out action MSE; "
-             "the depth with the higher mean score is the study's for that domain (study.py's `MLP_LAYERS`).", "",
-             "| Domain | Hidden layers of 256 | Seeds | Standard score | Held-out MSE | chosen |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## The raw MLP's depth per domain",
+        "",
+        "Behaviour cloning, 20000 steps of batch 256, the standard task, 16 rollouts per seed: mean score [95% CI] and held-out action MSE; "
+        "the depth with the higher mean score is the study's for that domain (study.py's `MLP_LAYERS`).",
+        "",
+        "| Domain | Hidden layers of 256 | Seeds | Standard score | Held-out MSE | chosen |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for domain in DOMAINS:
         found = {}
         for layers in sorted({r["mlp_layers"] for r in select(tuning_rows, domain=domain)}):
-            group = select(tuning_rows, domain=domain, mlp_layers=layers, task="standard", method="mlp")  # not the run's references
+            group = select(
+                tuning_rows, domain=domain, mlp_layers=layers, task="standard", method="mlp"
+            )  # not the run's references
             if (m := score_matrix(group)) is not None:
-                found[layers] = (estimate(m, "mean", reps, seed), m.shape[0], np.mean([r["held_out_mse"] for r in group if r["held_out_mse"] is not None]))
+                found[layers] = (
+                    estimate(m, "mean", reps, seed),
+                    m.shape[0],
+                    np.mean([r["held_out_mse"] for r in group if r["held_out_mse"] is not None]),
+                )
         for layers, (est, n, mse) in found.items():
             chosen = "yes" if len(found) > 1 and layers == max(found, key=lambda k: found[k][0][0]) else ""
             lines.append(f"| {domain} | {layers} | {n} | {cell(est)} | {mse:.4f} | {chosen} |")
@@ -282,21 +403,47 @@ def control_table(rows, control_rows, reps, seed):
     """Markdown of the raw MLP at the transformers' BC budget beside the MLP at its own and the fully fine-tuned C-BERT."""
     if not control_rows:
         return ""
-    lines = ["", "## The raw MLP at the transformers' budget", "",
-             "The same MLP and recipe trained for the transformers' steps and batch, against its own budget and C-BERT full fine-tuning: "
-             "mean score [95% CI] per task, held-out action MSE.", "",
-             "| Domain | Policy | Steps x batch | Seeds | Standard | Sensor failure | Dynamics change | Held-out MSE |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## The raw MLP at the transformers' budget",
+        "",
+        "The same MLP and recipe trained for the transformers' steps and batch, against its own budget and C-BERT full fine-tuning: "
+        "mean score [95% CI] per task, held-out action MSE.",
+        "",
+        "| Domain | Policy | Steps x batch | Seeds | Standard | Sensor failure | Dynamics change | Held-out MSE |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for domain in DOMAINS:
         if not select(control_rows, domain=domain):
             continue
-        for label, group in (("raw MLP", select(rows, domain=domain, method="mlp", algorithm="bc")), ("raw MLP", select(control_rows, domain=domain, algorithm="bc", method="mlp")),
-                             ("c-bert full", select(rows, domain=domain, method="pretrained", objective="c-bert", finetune="full", multi_domain=True, algorithm="bc"))):
+        for label, group in (
+            ("raw MLP", select(rows, domain=domain, method="mlp", algorithm="bc")),
+            ("raw MLP", select(control_rows, domain=domain, algorithm="bc", method="mlp")),
+            (
+                "c-bert full",
+                select(
+                    rows,
+                    domain=domain,
+                    method="pretrained",
+                    objective="c-bert",
+                    finetune="full",
+                    multi_domain=True,
+                    algorithm="bc",
+                ),
+            ),
+        ):
             if not group:
                 continue
-            cells = [cell(None if (m := score_matrix(select(group, task=t))) is None else estimate(m, "mean", reps, seed)) for t in ("standard", "sensor_failure", "dynamics_change")]
+            cells = [
+                cell(None if (m := score_matrix(select(group, task=t))) is None else estimate(m, "mean", reps, seed))
+                for t in ("standard", "sensor_failure", "dynamics_change")
+            ]
             mse = [r["held_out_mse"] for r in group if r["task"] == "standard" and r["held_out_mse"] is not None]
-            lines.append(f"| {domain} | {label} | {group[0]['num_steps']} x {group[0]['batch_size']} | {len({r['seed'] for r in group})} | " + " | ".join(cells)
-                         + (f" | {np.mean(mse):.4f} |" if mse else " | — |"))
+            lines.append(
+                f"| {domain} | {label} | {group[0]['num_steps']} x {group[0]['batch_size']} | {len({r['seed'] for r in group})} | "
+                + " | ".join(cells)
+                + (f" | {np.mean(mse):.4f} |" if mse else " | — |")
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -304,10 +451,18 @@ def recipe_label(args: dict) -> str:
     """A BC run's fine-tuning recipe as its config gives it, e.g. 'cosine (warm-up 5%), AdamW wd 0.01, betas 0.9/0.95, clip 1, head lr 0.001'."""
     if not args:
         return "unknown"
-    parts = ["constant" if args.get("lr_schedule", "constant") == "constant" else f"cosine (warm-up {100 * args.get('warmup_fraction', 0):g}%)",
-             f"lr {args.get('learning_rate', 3e-4):g}"]
+    parts = [
+        "constant"
+        if args.get("lr_schedule", "constant") == "constant"
+        else f"cosine (warm-up {100 * args.get('warmup_fraction', 0):g}%)",
+        f"lr {args.get('learning_rate', 3e-4):g}",
+    ]
     parts += [f"AdamW wd {args['weight_decay']:g}"] if args.get("weight_decay") else []
-    parts += [f"betas {args['adam_betas'][0]:g}/{args['adam_betas'][1]:g}"] if list(args.get("adam_betas", [0.9, 0.999])) != [0.9, 0.999] else []
+    parts += (
+        [f"betas {args['adam_betas'][0]:g}/{args['adam_betas'][1]:g}"]
+        if list(args.get("adam_betas", [0.9, 0.999])) != [0.9, 0.999]
+        else []
+    )
     parts += [f"clip {args['grad_clip']:g}"] if args.get("grad_clip") else []
     parts += [f"head lr {args['head_lr']:g}"] if args.get("head_lr") else []
     parts += [f"dropout {args['dropout']:g}"] if args.get("dropout") else []
@@ -359,7 +514,11 @@ def best(rows, key, metric, reps, seed):
 
 def cell(est, label=None):
     """'mean [low, high]', the winning group's label after it where one was chosen; '—' for no runs."""
-    return "—" if est is None else f"{est[0]:.3f} [{est[1]:.3f}, {est[2]:.3f}]" + (f" ({', '.join(map(str, label))})" if label else "")
+    return (
+        "—"
+        if est is None
+        else f"{est[0]:.3f} [{est[1]:.3f}, {est[2]:.3f}]" + (f" ({', '.join(map(str, label))})" if label else "")
+    )
 
 
 PAPER_TASKS = {"IL": "IL", "Off-RL": "offline_rl", "Sensor failure": "sensor_failure", "Dynamics change": "dynamics_change"}
@@ -372,76 +531,130 @@ def paper_results(path):
     if not path or not os.path.exists(path):
         return {}
     with open(path) as f:
-        return {(r["table"], r["domain"], r["task"], r["column"]): f"{float(r['mean']):.3f} ± {float(r['ci']):.3f}" for r in csv.DictReader(f)}
+        return {
+            (r["table"], r["domain"], r["task"], r["column"]): f"{float(r['mean']):.3f} ± {float(r['ci']):.3f}"
+            for r in csv.DictReader(f)
+        }
 
 
 def tables(rows, reps, seed, paper=None):
     """Markdown of Tables 1 and 2 (means with 95% CIs; '—' where no run exists), the paper's numbers beside them."""
     paper = paper or {}
-    lines = ["## Table 1: raw-observation MLP vs modality-level vs component-level tokenisation", "",
-             "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper, named after it. "
-             "The paper's: its Table 1 (10 x 256 models, 5 seeds x 256 rollouts), mean ± its interval.", "",
-             "| Domain | Task | RL policy from raw obs | Modality-level | Component-level | Paper: raw obs / modality / component |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "## Table 1: raw-observation MLP vs modality-level vs component-level tokenisation",
+        "",
+        "Mean expert-normalised score [95% stratified bootstrap CI]; the best objective / fine-tuning per cell, as in the paper, named after it. "
+        "The paper's: its Table 1 (10 x 256 models, 5 seeds x 256 rollouts), mean ± its interval.",
+        "",
+        "| Domain | Task | RL policy from raw obs | Modality-level | Component-level | Paper: raw obs / modality / component |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for domain in DOMAINS:
         for task, (algorithm, kind) in TASKS.items():
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             mlp = score_matrix(select(sel, method="mlp"))
             n = len({r["variant"] for r in sel}) or {"sensor_failure": 11, "dynamics_change": 4}.get(kind, 1)
-            multi = select(sel, method="pretrained", multi_domain=True)  # the paper's Table 1: models pre-trained on all domains
+            multi = select(
+                sel, method="pretrained", multi_domain=True
+            )  # the paper's Table 1: models pre-trained on all domains
             mod = best(select(multi, tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
             comp = best(select(multi, tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
-            ref = " / ".join(paper.get(("table1", domain, PAPER_TASKS[task], c), "—") for c in ("mlp_raw_obs", "modality_level", "component_level"))
-            lines.append(f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} | {ref} |")
+            ref = " / ".join(
+                paper.get(("table1", domain, PAPER_TASKS[task], c), "—")
+                for c in ("mlp_raw_obs", "modality_level", "component_level")
+            )
+            lines.append(
+                f"| {domain} | {task} [{n}] | {cell(None if mlp is None else estimate(mlp, 'mean', reps, seed))} | {cell(*mod)} | {cell(*comp)} | {ref} |"
+            )
     steps = {}  # {domain: {(steps, batch): fine-tuning modes}}: study.py doubles a domain's transformer BC steps where its bc-budget check asks for it
     for r in select(rows, algorithm="bc", method="pretrained"):
         if r["num_steps"]:
             steps.setdefault(r["domain"], {}).setdefault((r["num_steps"], r["batch_size"]), set()).add(r["finetune"])
     if steps:
-        lines += ["", "Behaviour cloning's steps x batch for the pre-trained transformers, per domain: "
-                  + "; ".join(f"{d} " + ", ".join(f"{n} x {bs} ({', '.join(sorted(modes))})" for (n, bs), modes in sorted(steps[d].items()))
-                              for d in DOMAINS if d in steps) + "."]
-    lines += ["", "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training", "",
-              "The paper's Table 2 averages the four domains: "
-              + "; ".join(f"{task}: multi-domain {paper.get(('table2', 'all', PAPER_TASKS[task], 'multi_domain_pretraining'), '—')}, single-domain "
-                          f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'single_domain_pretraining'), '—')}, raw obs "
-                          f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'mlp_raw_obs'), '—')}, no pre-training "
-                          f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'no_pretraining'), '—')}" for task in ("Sensor failure", "Dynamics change")) + ".", "",
-              "| Domain | Task | Multi-domain | Single-domain | RL policy from raw obs | No pre-training |", "| --- | --- | --- | --- | --- | --- |"]
+        lines += [
+            "",
+            "Behaviour cloning's steps x batch for the pre-trained transformers, per domain: "
+            + "; ".join(
+                f"{d} " + ", ".join(f"{n} x {bs} ({', '.join(sorted(modes))})" for (n, bs), modes in sorted(steps[d].items()))
+                for d in DOMAINS
+                if d in steps
+            )
+            + ".",
+        ]
+    lines += [
+        "",
+        "## Table 2: multi-domain vs single-domain pre-training (C-BERT), raw MLP, no pre-training",
+        "",
+        "The paper's Table 2 averages the four domains: "
+        + "; ".join(
+            f"{task}: multi-domain {paper.get(('table2', 'all', PAPER_TASKS[task], 'multi_domain_pretraining'), '—')}, single-domain "
+            f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'single_domain_pretraining'), '—')}, raw obs "
+            f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'mlp_raw_obs'), '—')}, no pre-training "
+            f"{paper.get(('table2', 'all', PAPER_TASKS[task], 'no_pretraining'), '—')}"
+            for task in ("Sensor failure", "Dynamics change")
+        )
+        + ".",
+        "",
+        "| Domain | Task | Multi-domain | Single-domain | RL policy from raw obs | No pre-training |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for domain in DOMAINS:
         for task in ("Sensor failure", "Dynamics change"):
             algorithm, kind = TASKS[task]
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             bert = select(sel, method="pretrained", objective="c-bert")
-            common = {r["finetune"] for r in bert if r["multi_domain"]} & {r["finetune"] for r in bert if not r["multi_domain"]}
+            common = {r["finetune"] for r in bert if r["multi_domain"]} & {
+                r["finetune"] for r in bert if not r["multi_domain"]
+            }
             bert = [r for r in bert if not common or r["finetune"] in common]  # compare the two in the same fine-tuning modes
             multi = cell(*best(select(bert, multi_domain=True), ("finetune",), "mean", reps, seed))
             single = cell(*best(select(bert, multi_domain=False), ("finetune",), "mean", reps, seed))
             others = [score_matrix(select(sel, method=m)) for m in ("mlp", "scratch")]
             others = [None if m is None else estimate(m, "mean", reps, seed) for m in others]
             lines.append(f"| {domain} | {task} | {multi} | {single} | {cell(others[0])} | {cell(others[1])} |")
-    lines += ["", "## References and controls", "",
-              "What a score means: the same normalised score for a probe on the transformer with random weights (frozen; the representation "
-              "control), for zero torques and for the dataset's mean action held constant (measured in every run's own rollouts, an interval "
-              "over runs), and the dataset's mean return (standard task).", "",
-              "| Domain | Task | Random-feature probe | Zero action | Dataset-mean action | Dataset mean return |", "| --- | --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        "## References and controls",
+        "",
+        "What a score means: the same normalised score for a probe on the transformer with random weights (frozen; the representation "
+        "control), for zero torques and for the dataset's mean action held constant (measured in every run's own rollouts, an interval "
+        "over runs), and the dataset's mean return (standard task).",
+        "",
+        "| Domain | Task | Random-feature probe | Zero action | Dataset-mean action | Dataset mean return |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for domain in DOMAINS:
         for task, (algorithm, kind) in TASKS.items():
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
-            mats = [score_matrix(select(sel, method=m)) for m in ("random features", "zero-action", "dataset-mean-action", "dataset-return")]
-            lines.append(f"| {domain} | {task} | " + " | ".join(cell(None if m is None else estimate(m, "mean", reps, seed)) for m in mats) + " |")
-    lines += ["", "## Open loop and closed loop (behaviour cloning, standard task)", "",
-              "The closed-loop score beside the policy's action MSE on held-out episodes (open loop, at the end of training, mean over seeds): "
-              "with the dataset's past actions in each window, as in training, and with the policy's own past actions, as in a rollout "
-              "(the same for the raw MLP, which reads no past actions).", "",
-              "| Domain | Policy | Score | Held-out action MSE | with its own past actions |", "| --- | --- | --- | --- | --- |"]
+            mats = [
+                score_matrix(select(sel, method=m))
+                for m in ("random features", "zero-action", "dataset-mean-action", "dataset-return")
+            ]
+            lines.append(
+                f"| {domain} | {task} | "
+                + " | ".join(cell(None if m is None else estimate(m, "mean", reps, seed)) for m in mats)
+                + " |"
+            )
+    lines += [
+        "",
+        "## Open loop and closed loop (behaviour cloning, standard task)",
+        "",
+        "The closed-loop score beside the policy's action MSE on held-out episodes (open loop, at the end of training, mean over seeds): "
+        "with the dataset's past actions in each window, as in training, and with the policy's own past actions, as in a rollout "
+        "(the same for the raw MLP, which reads no past actions).",
+        "",
+        "| Domain | Policy | Score | Held-out action MSE | with its own past actions |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for domain in DOMAINS:
         sel = [r for r in select(rows, domain=domain, algorithm="bc", task="standard") if r["held_out_mse"] is not None]
         for label, group in sorted(groups_of(sel).items()):
             m = score_matrix(group)
             own = [r["held_out_mse_own"] for r in group if r["held_out_mse_own"] is not None]
-            lines.append(f"| {domain} | {label} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} | "
-                         f"{np.mean([r['held_out_mse'] for r in group]):.4f} | {f'{np.mean(own):.4f}' if own else '—'} |")
+            lines.append(
+                f"| {domain} | {label} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} | "
+                f"{np.mean([r['held_out_mse'] for r in group]):.4f} | {f'{np.mean(own):.4f}' if own else '—'} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -449,7 +662,11 @@ def groups_of(rows):
     """{label: rows} of the policies in `rows`: 'objective fine-tuning' (plus 'single-domain') for pre-trained ones, else the baseline."""
     out = {}
     for r in rows:
-        label = r["method"] if r["method"] != "pretrained" else f"{r['objective']} {r['finetune']}" + ("" if r["multi_domain"] else " single-domain")
+        label = (
+            r["method"]
+            if r["method"] != "pretrained"
+            else f"{r['objective']} {r['finetune']}" + ("" if r["multi_domain"] else " single-domain")
+        )
         out.setdefault(label, []).append(r)
     return out
 
@@ -472,14 +689,19 @@ def zeroshot_errors(zeroshot):
                 for field, name in (("model", z["objective"]), *((ref.replace(" ", "_"), ref) for ref in REFERENCES)):
                     if field in r:
                         found.setdefault(name, {}).setdefault(task, []).append(r[field]["mse_mu_law"])
-    return {name: {task: tuple(float(np.mean([v[k] for v in ests])) for k in ("mean", "ci_low", "ci_high")) for task, ests in tasks.items()}
-            for name, tasks in found.items()}
+    return {
+        name: {
+            task: tuple(float(np.mean([v[k] for v in ests])) for k in ("mean", "ci_low", "ci_high"))
+            for task, ests in tasks.items()
+        }
+        for name, tasks in found.items()
+    }
 
 
 def kept_step(z):
     """The step of a zero-shot result's checkpoint if it is a kept one (checkpoint_<step>.pt), else None."""
     name = os.path.basename(z.get("checkpoint", "checkpoint.pt"))
-    return int(name[len("checkpoint_"):-3]) if name.startswith("checkpoint_") else None
+    return int(name[len("checkpoint_") : -3]) if name.startswith("checkpoint_") else None
 
 
 def budget_curves(zeroshot):
@@ -490,7 +712,11 @@ def budget_curves(zeroshot):
         if (step := kept_step(z)) is None:
             continue
         run = os.path.dirname(z["checkpoint"])
-        records = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))] if os.path.exists(os.path.join(run, "metrics.jsonl")) else []
+        records = (
+            [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+            if os.path.exists(os.path.join(run, "metrics.jsonl"))
+            else []
+        )
         val = next((r["val/loss"] for r in records if r.get("step") == step and "val/loss" in r), None)
         errs = {}
         for key, r in z["results"].items():
@@ -504,13 +730,23 @@ def budget_table(zeroshot):
     """Markdown of the pre-training budget curve (`budget_curves`), after a blank line; empty without kept checkpoints."""
     if not (curves := budget_curves(zeroshot)):
         return ""
-    lines = ["", "## Pre-training budget: validation CE and zero-shot error against pre-training steps", "",
-             "Kept checkpoints of one longer run per objective (the learning rate there is mid-schedule); zero-shot MSE of the modality "
-             "predictions in mu-law space, mean over domains.", "", "| Model | Step | Val CE | AP | FP | IP |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## Pre-training budget: validation CE and zero-shot error against pre-training steps",
+        "",
+        "Kept checkpoints of one longer run per objective (the learning rate there is mid-schedule); zero-shot MSE of the modality "
+        "predictions in mu-law space, mean over domains.",
+        "",
+        "| Model | Step | Val CE | AP | FP | IP |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for (objective, _), curve in curves.items():
         for step, val, errs in curve:
-            lines.append(f"| {objective} | {step} | {'—' if val is None else f'{val:.3f}'} | " + " | ".join(
-                f"{errs[t]:.4f}" if t in errs else "—" for t in ("AP", "FP", "IP")) + " |")
+            lines.append(
+                f"| {objective} | {step} | {'—' if val is None else f'{val:.3f}'} | "
+                + " | ".join(f"{errs[t]:.4f}" if t in errs else "—" for t in ("AP", "FP", "IP"))
+                + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -524,17 +760,29 @@ def bc_budget_curves(budget_rows):
     downstream budget runs (one seed each; of two runs of one policy, the later by path counts)."""
     out = {}
     for domain in sorted({r["domain"] for r in budget_rows}):
-        for label, group in sorted(groups_of([r for r in select(budget_rows, domain=domain, task="standard") if r["curve"]]).items()):
+        for label, group in sorted(
+            groups_of([r for r in select(budget_rows, domain=domain, task="standard") if r["curve"]]).items()
+        ):
             latest = max(r["run"] for r in group)
             last = [r for r in group if r["run"] == latest]
-            out[(domain, label)] = (last[0]["curve"], float(np.mean([r["score"] for r in last])), last[0]["seed"], final_error(last[0]))
+            out[(domain, label)] = (
+                last[0]["curve"],
+                float(np.mean([r["score"] for r in last])),
+                last[0]["seed"],
+                final_error(last[0]),
+            )
     return out
 
 
 def half_budget_error(rows, domain, label, seed, steps):
     """`final_error` of the study's BC run of the same policy and seed with half the steps, or None."""
-    found = [r for r in groups_of([r for r in select(rows, domain=domain, algorithm="bc", task="standard", seed=seed) if r["curve"]]).get(label, [])
-             if 2 * r["curve"][-1][0] == steps]
+    found = [
+        r
+        for r in groups_of(
+            [r for r in select(rows, domain=domain, algorithm="bc", task="standard", seed=seed) if r["curve"]]
+        ).get(label, [])
+        if 2 * r["curve"][-1][0] == steps
+    ]
     return final_error(found[-1]) if found else None
 
 
@@ -553,30 +801,46 @@ def bc_budget_table(budget_rows, rows):
     BC runs, `rows`, mean over seeds) as the reference; empty without budget runs."""
     if not (curves := bc_budget_curves(budget_rows)):
         return ""
-    lines = ["", "## Downstream budget: behaviour cloning's held-out error against BC steps", "",
-             "One BC run per policy (one seed) at twice the study's steps. Within it: the held-out action MSE, the mean of the evaluations in "
-             "0.4-0.5 of its steps and in its last tenth, and its fall over that last doubling (with a decaying learning rate the end of any "
-             "curve flattens, so this says little there). Against the study: the final held-out MSE (each run's own, the one study.py's verdict "
-             "reads) of the study's run of the same policy and seed with half the steps, and this run's final one's fall from it: the study's "
-             "budget is flat when it is less than 5%. Score: the standard "
-             "task, closed loop, that seed's rollouts.", "",
-             "| Domain | Policy | Steps | Held-out MSE, middle | end | Fall over the last doubling | Flat | The study's run, half the steps | "
-             "Fall from it | Study's budget flat | Score |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## Downstream budget: behaviour cloning's held-out error against BC steps",
+        "",
+        "One BC run per policy (one seed) at twice the study's steps. Within it: the held-out action MSE, the mean of the evaluations in "
+        "0.4-0.5 of its steps and in its last tenth, and its fall over that last doubling (with a decaying learning rate the end of any "
+        "curve flattens, so this says little there). Against the study: the final held-out MSE (each run's own, the one study.py's verdict "
+        "reads) of the study's run of the same policy and seed with half the steps, and this run's final one's fall from it: the study's "
+        "budget is flat when it is less than 5%. Score: the standard "
+        "task, closed loop, that seed's rollouts.",
+        "",
+        "| Domain | Policy | Steps | Held-out MSE, middle | end | Fall over the last doubling | Flat | The study's run, half the steps | "
+        "Fall from it | Study's budget flat | Score |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
 
     def cells(mid, end, fall):
-        return (" | ".join("—" if x is None else f"{x:.4f}" for x in (mid, end)) + f" | {'—' if fall is None else f'{100 * fall:.1f}%'}"
-                + f" | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'}")
+        return (
+            " | ".join("—" if x is None else f"{x:.4f}" for x in (mid, end))
+            + f" | {'—' if fall is None else f'{100 * fall:.1f}%'}"
+            + f" | {'—' if fall is None else 'yes' if fall < 0.05 else 'no'}"
+        )
+
     for (domain, label), (curve, score, seed, final) in curves.items():
         half = half_budget_error(rows, domain, label, seed, curve[-1][0])
         fall = None if half is None else (half - final) / half
         against = "— | — | —" if half is None else f"{half:.4f} | {100 * fall:.1f}% | {'yes' if fall < 0.05 else 'no'}"
         lines.append(f"| {domain} | {label} | {curve[-1][0]} | {cells(*last_doubling(curve))} | {against} | {score:.3f} |")
     for domain in sorted({d for d, _ in curves}):
-        mlp = {(r["run"], r["seed"]): r["curve"] for r in select(rows, domain=domain, algorithm="bc", task="standard", method="mlp") if r["curve"]}
+        mlp = {
+            (r["run"], r["seed"]): r["curve"]
+            for r in select(rows, domain=domain, algorithm="bc", task="standard", method="mlp")
+            if r["curve"]
+        }
         if found := [x for x in map(last_doubling, mlp.values()) if x[0] is not None]:
             mid, end = np.mean([x[0] for x in found]), np.mean([x[1] for x in found])
-            lines.append(f"| {domain} | mlp (the study's BC runs, mean of {len(found)} seeds) | {next(iter(mlp.values()))[-1][0]} | "
-                         f"{cells(mid, end, (mid - end) / mid)} | — | — | — | — |")
+            lines.append(
+                f"| {domain} | mlp (the study's BC runs, mean of {len(found)} seeds) | {next(iter(mlp.values()))[-1][0]} | "
+                f"{cells(mid, end, (mid - end) / mid)} | — | — | — | — |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -604,32 +868,48 @@ def recipe_table(recipe_rows, reps, seed):
     """Markdown of the fine-tuning recipes at equal steps, after a blank line; empty without recipe runs."""
     if not (curves := recipe_curves(recipe_rows)):
         return ""
-    lines = ["", "## Fine-tuning recipes at equal steps (behaviour cloning, standard task)", "",
-             "Held-out action MSE at the end (mean over seeds; with the dataset's and with the policy's own past actions) and the closed-loop "
-             "score, mean over seeds [95% CI].", "",
-             "| Domain | Policy | Recipe | Steps | Seeds | Held-out MSE | with its own past actions | Score |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## Fine-tuning recipes at equal steps (behaviour cloning, standard task)",
+        "",
+        "Held-out action MSE at the end (mean over seeds; with the dataset's and with the policy's own past actions) and the closed-loop "
+        "score, mean over seeds [95% CI].",
+        "",
+        "| Domain | Policy | Recipe | Steps | Seeds | Held-out MSE | with its own past actions | Score |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for (domain, label, recipe), (steps, mse, group) in curves.items():
         own = [r["held_out_mse_own"] for r in group if r["held_out_mse_own"] is not None]
         m = score_matrix(group)
-        lines.append(f"| {domain} | {label} | {recipe} | {steps[-1]} | {len({r['seed'] for r in group})} | {mse[-1]:.4f} | "
-                     f"{f'{np.mean(own):.4f}' if own else '—'} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} |")
+        lines.append(
+            f"| {domain} | {label} | {recipe} | {steps[-1]} | {len({r['seed'] for r in group})} | {mse[-1]:.4f} | "
+            f"{f'{np.mean(own):.4f}' if own else '—'} | {cell(None if m is None else estimate(m, 'mean', reps, seed))} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def zeroshot_table(zeroshot):
     """Markdown of Figure 2b's numbers (`zeroshot_errors`)."""
     errs = zeroshot_errors(zeroshot)
-    lines = ["## Figure 2b: zero-shot modality prediction, multi-domain models", "",
-             "MSE in mu-law space, mean over domains [mean of the per-domain 95% bootstrap bounds].", "",
-             "| Model | AP | FP | IP |", "| --- | --- | --- | --- |"]
+    lines = [
+        "## Figure 2b: zero-shot modality prediction, multi-domain models",
+        "",
+        "MSE in mu-law space, mean over domains [mean of the per-domain 95% bootstrap bounds].",
+        "",
+        "| Model | AP | FP | IP |",
+        "| --- | --- | --- | --- |",
+    ]
     for name in [o for o in objective_order(set(errs) - set(REFERENCES)) + list(REFERENCES) if o in errs]:
         lines.append(f"| {name} | {' | '.join(cell(errs[name].get(t)) for t in ('AP', 'FP', 'IP'))} |")
     return "\n".join(lines) + "\n"
 
 
-AGGREGATE = {"component level (C-BERT full)": dict(method="pretrained", objective="c-bert", finetune="full", multi_domain=True),
-             "modality level (MTM full)": dict(method="pretrained", objective="mtm", finetune="full", multi_domain=True),
-             "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")}  # the aggregate's policies; Table 1's: all but scratch
+AGGREGATE = {
+    "component level (C-BERT full)": dict(method="pretrained", objective="c-bert", finetune="full", multi_domain=True),
+    "modality level (MTM full)": dict(method="pretrained", objective="mtm", finetune="full", multi_domain=True),
+    "no pre-training": dict(method="scratch"),
+    "raw MLP": dict(method="mlp"),
+}  # the aggregate's policies; Table 1's: all but scratch
 
 
 def aggregate_rows(rows):
@@ -652,17 +932,28 @@ def aggregate_table(rows, reps, seed):
     shared = sorted({r["domain"] for rs in kept.values() for r in rs})
     if len(shared) < 2:
         return ""
-    lines = ["", "## Aggregate over domains (Figure 2a style)", "",
-             f"Over {', '.join(shared)}: the BC settings Table 1's three policies have all run, pooled per task (a column of rliable's matrix is one "
-             "domain's setting: 1 per domain for the standard task, 11 for sensor failure, 4 for dynamics change; a row one seed), IQM and mean "
-             "[95% stratified bootstrap CI]. Every setting weighs each of them alike, so sensor failure holds 11 of its 16 columns per domain "
-             "(aggregate.png's left panel)." + (f" Left out, run on fewer settings: {', '.join(left_out)}." if left_out else ""), "",
-             "| Policy | Metric | Standard | Sensor failure | Dynamics change | Every setting |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        "## Aggregate over domains (Figure 2a style)",
+        "",
+        f"Over {', '.join(shared)}: the BC settings Table 1's three policies have all run, pooled per task (a column of rliable's matrix is one "
+        "domain's setting: 1 per domain for the standard task, 11 for sensor failure, 4 for dynamics change; a row one seed), IQM and mean "
+        "[95% stratified bootstrap CI]. Every setting weighs each of them alike, so sensor failure holds 11 of its 16 columns per domain "
+        "(aggregate.png's left panel)." + (f" Left out, run on fewer settings: {', '.join(left_out)}." if left_out else ""),
+        "",
+        "| Policy | Metric | Standard | Sensor failure | Dynamics change | Every setting |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for name, rs in kept.items():
-        mats = [score_matrix(select(rs, task=task)) for task in ("standard", "sensor_failure", "dynamics_change")] + [score_matrix(rs)]
+        mats = [score_matrix(select(rs, task=task)) for task in ("standard", "sensor_failure", "dynamics_change")] + [
+            score_matrix(rs)
+        ]
         for metric in ("iqm", "mean"):
-            lines.append(f"| {name} | {metric.upper() if metric == 'iqm' else metric} | "
-                         + " | ".join("—" if m is None else cell(estimate(m, metric, reps, seed)) for m in mats) + " |")
+            lines.append(
+                f"| {name} | {metric.upper() if metric == 'iqm' else metric} | "
+                + " | ".join("—" if m is None else cell(estimate(m, metric, reps, seed)) for m in mats)
+                + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -679,13 +970,20 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
 
     written = []
     # 2a: IQM per objective, multi-domain pre-training, full fine-tuning, all domains and tasks
-    est = {o: estimate(m, "iqm", reps, seed) for o in objective_order(r["objective"] for r in rows)
-           if (m := score_matrix(select(rows, method="pretrained", objective=o, finetune="full", multi_domain=True))) is not None}
+    est = {
+        o: estimate(m, "iqm", reps, seed)
+        for o in objective_order(r["objective"] for r in rows)
+        if (m := score_matrix(select(rows, method="pretrained", objective=o, finetune="full", multi_domain=True))) is not None
+    }
     if est:
         fig, ax = plt.subplots(figsize=(6, 3))
         names = list(est)
-        ax.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T,
-                color=[objective_colour(n) for n in names])
+        ax.barh(
+            names,
+            [est[n][0] for n in names],
+            xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T,
+            color=[objective_colour(n) for n in names],
+        )
         for ref, style in (("zero-action", "--"), ("dataset-mean-action", ":")):
             if (m := score_matrix(select(rows, method=ref))) is not None:
                 ax.axvline(estimate(m, "iqm", reps, seed)[0], color="k", linestyle=style, lw=1, label=ref.replace("-", " "))
@@ -716,14 +1014,34 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
     # 3a / 3b: performance profiles of imitation learning (every BC task), C-BERT against the baselines
     taus = np.linspace(0.0, 1.5, 31)
     bert = dict(method="pretrained", objective="c-bert")
-    for name, groups in (("fig3a_finetuning.png", {"full": bert | dict(finetune="full", multi_domain=True), "last-layer": bert | dict(finetune="last-layer", multi_domain=True),
-                                                    "probe": bert | dict(finetune="probe", multi_domain=True), "raw MLP": dict(method="mlp")}),
-                         ("fig3b_pretraining.png", {"multi-domain": bert | dict(finetune="full", multi_domain=True), "single-domain": bert | dict(finetune="full", multi_domain=False),
-                                                     "no pre-training": dict(method="scratch"), "raw MLP": dict(method="mlp")})):
+    for name, groups in (
+        (
+            "fig3a_finetuning.png",
+            {
+                "full": bert | dict(finetune="full", multi_domain=True),
+                "last-layer": bert | dict(finetune="last-layer", multi_domain=True),
+                "probe": bert | dict(finetune="probe", multi_domain=True),
+                "raw MLP": dict(method="mlp"),
+            },
+        ),
+        (
+            "fig3b_pretraining.png",
+            {
+                "multi-domain": bert | dict(finetune="full", multi_domain=True),
+                "single-domain": bert | dict(finetune="full", multi_domain=False),
+                "no pre-training": dict(method="scratch"),
+                "raw MLP": dict(method="mlp"),
+            },
+        ),
+    ):
         mats = {k: m for k, want in groups.items() if (m := score_matrix(select(rows, algorithm="bc", **want))) is not None}
         if not mats:
             continue
-        refs = {k: m for k in ("zero-action", "dataset-mean-action") if (m := score_matrix(select(rows, algorithm="bc", method=k))) is not None}
+        refs = {
+            k: m
+            for k in ("zero-action", "dataset-mean-action")
+            if (m := score_matrix(select(rows, algorithm="bc", method=k))) is not None
+        }
         np.random.seed(seed)
         profiles, cis = rly.create_performance_profile(mats | refs, taus, reps=reps)
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -743,7 +1061,14 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
             steps = [c[0] for c in curve]
             axes[0].plot(steps, [np.nan if c[1] is None else c[1] for c in curve], marker=".", color=f"C{i}", label=objective)
             for task, style in (("FP", "-"), ("IP", "--")):
-                axes[1].plot(steps, [c[2].get(task, np.nan) for c in curve], marker=".", color=f"C{i}", linestyle=style, label=f"{objective} {task}")
+                axes[1].plot(
+                    steps,
+                    [c[2].get(task, np.nan) for c in curve],
+                    marker=".",
+                    color=f"C{i}",
+                    linestyle=style,
+                    label=f"{objective} {task}",
+                )
         errs = zeroshot_errors(zeroshot)
         for ref, color in zip(REFERENCES, ("0.3", "0.6")):
             for task, style in (("FP", "-"), ("IP", "--")):
@@ -755,12 +1080,21 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         fig.savefig(os.path.join(out, "pretraining_budget.png"), dpi=100), plt.close(fig)
         written.append("pretraining_budget.png")
     # held-out (open-loop) action error of behaviour cloning against training steps, mean over seeds and domains
-    curves = {label: mean_curve(group) for label, group in groups_of([r for r in select(rows, algorithm="bc", task="standard") if r["curve"]]).items()}
+    curves = {
+        label: mean_curve(group)
+        for label, group in groups_of([r for r in select(rows, algorithm="bc", task="standard") if r["curve"]]).items()
+    }
     if curves:
         fig, ax = plt.subplots(figsize=(6, 4))
         for i, (label, (steps, mse)) in enumerate(sorted(curves.items())):
             ax.plot(steps, mse, marker=".", label=label, color=plt.cm.tab20(i % 20))  # more lines than tab10 has colours
-        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
+        (
+            ax.set_xlabel("behaviour-cloning step"),
+            ax.set_ylabel("held-out action MSE (open loop)"),
+            ax.set_xscale("log"),
+            ax.set_yscale("log"),
+            ax.legend(fontsize=7),
+        )
         ax.set_title("Behaviour cloning: held-out error")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
         written.append("bc_held_out_curves.png")
@@ -768,11 +1102,27 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
     if curves := bc_budget_curves(budget_rows):
         fig, ax = plt.subplots(figsize=(6, 4))
         for i, ((domain, label), (curve, *_)) in enumerate(curves.items()):
-            ax.plot([c[0] for c in curve], [c[2] for c in curve], marker=".", color=f"C{i}", label=f"{label} ({domain})" if len({d for d, _ in curves}) > 1 else label)
-        mlp = [r["held_out_mse"] for r in select(rows, algorithm="bc", task="standard", method="mlp") if r["held_out_mse"] is not None]
+            ax.plot(
+                [c[0] for c in curve],
+                [c[2] for c in curve],
+                marker=".",
+                color=f"C{i}",
+                label=f"{label} ({domain})" if len({d for d, _ in curves}) > 1 else label,
+            )
+        mlp = [
+            r["held_out_mse"]
+            for r in select(rows, algorithm="bc", task="standard", method="mlp")
+            if r["held_out_mse"] is not None
+        ]
         if mlp:
             ax.axhline(np.mean(mlp), color="k", linestyle="--", lw=1, label="raw MLP at the end of its BC")
-        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
+        (
+            ax.set_xlabel("behaviour-cloning step"),
+            ax.set_ylabel("held-out action MSE (open loop)"),
+            ax.set_xscale("log"),
+            ax.set_yscale("log"),
+            ax.legend(fontsize=7),
+        )
         ax.set_title("Downstream budget: held-out error of longer BC runs")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_budget.png"), dpi=100), plt.close(fig)
         written.append("bc_budget.png")
@@ -789,11 +1139,24 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         axes[2].set_ylabel("BC held-out action MSE (seed 1)")
         twin = axes[2].twinx()
         for k, style in (("standard", "-"), ("sensor_failure", "--"), ("dynamics_change", ":")):
-            twin.plot(epochs, [p[6].get(k, np.nan) for p in points], marker=".", color="C2", linestyle=style, label=k.replace("_", " "))
+            twin.plot(
+                epochs,
+                [p[6].get(k, np.nan) for p in points],
+                marker=".",
+                color="C2",
+                linestyle=style,
+                label=k.replace("_", " "),
+            )
         twin.set_ylabel("BC score (seed 1)"), twin.legend(fontsize=6, loc="upper right")
         for ax in axes:
-            ax.set_xscale("log", base=2), ax.set_xlabel("pre-training epochs"), ax.set_xticks(epochs, [f"{e:g}" for e in epochs])
-            ax.set_xlim(min(epochs) / 1.25, max(epochs) * 1.25)  # set, not autoscaled: a panel whose points are all missing has no data to scale
+            (
+                ax.set_xscale("log", base=2),
+                ax.set_xlabel("pre-training epochs"),
+                ax.set_xticks(epochs, [f"{e:g}" for e in epochs]),
+            )
+            ax.set_xlim(
+                min(epochs) / 1.25, max(epochs) * 1.25
+            )  # set, not autoscaled: a panel whose points are all missing has no data to scale
         fig.suptitle("Pre-training budget curve: C-BERT, all four domains"), fig.tight_layout()
         fig.savefig(os.path.join(out, "pretraining_curve.png"), dpi=100), plt.close(fig)
         written.append("pretraining_curve.png")
@@ -810,7 +1173,9 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
                 twin.fill_between(np.arange(len(d["usage"])), d["usage"], color="C1", alpha=0.35, lw=0)
                 twin.set_yscale("log"), twin.set_ylim(1e-7, 1), twin.set_ylabel("share of the data's tokens", color="C1")
             left.legend(fontsize=6, loc="lower left")
-            left.set_title(f"{epochs:g} epochs: adjacent bins (mean norm {d['bin_norm']:.3f}, init {d['init_norm']:.3f})", fontsize=9)
+            left.set_title(
+                f"{epochs:g} epochs: adjacent bins (mean norm {d['bin_norm']:.3f}, init {d['init_norm']:.3f})", fontsize=9
+            )
             im = right.imshow(d["similarity"], vmin=-1, vmax=1, cmap="RdBu_r", origin="lower")
             right.axvline(d["zero_bin"], color="k", lw=0.6), right.axhline(d["zero_bin"], color="k", lw=0.6)
             right.set_title(f"{epochs:g} epochs: cosine between every two bins (lines: the bin of 0)", fontsize=9)
@@ -824,12 +1189,21 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
 
         # one row per policy in every panel (blank where a domain lacks it), one colour scale (0 to 1, higher values capped, each printed)
         labels = sorted({lab for _, groups in panels for lab in groups})
-        fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels) + 2.5, 0.4 * len(labels) + 2.2), squeeze=False, sharey=True)
+        fig, axes = plt.subplots(
+            1, len(panels), figsize=(3.4 * len(panels) + 2.5, 0.4 * len(labels) + 2.2), squeeze=False, sharey=True
+        )
         for ax, (domain, groups) in zip(axes[0], panels):
             names = SPECS[domain].obs_names
             sensors = sorted({int(r["variant"].split("_")[1]) for r in select(sensor, domain=domain)})
-            grid = np.array([[np.mean([r["score"] for r in groups.get(lab, []) if r["variant"] == f"sensor_{i}"] or [np.nan]) for i in sensors]
-                             for lab in labels])
+            grid = np.array(
+                [
+                    [
+                        np.mean([r["score"] for r in groups.get(lab, []) if r["variant"] == f"sensor_{i}"] or [np.nan])
+                        for i in sensors
+                    ]
+                    for lab in labels
+                ]
+            )
             im = ax.imshow(np.clip(grid, 0, 1), vmin=0, vmax=1, cmap="viridis", aspect="auto")
             ax.set_xticks(range(len(sensors)), [names[i] for i in sensors], rotation=90, fontsize=6)
             ax.set_yticks(range(len(labels)), labels, fontsize=7), ax.set_title(domain)
@@ -848,24 +1222,53 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         fig, (left, right) = plt.subplots(1, 2, figsize=(11, 3.6))
         est = {k: estimate(m, "iqm", reps, seed) for k, m in mats.items()}
         names = list(est)
-        left.barh(names, [est[n][0] for n in names], xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T, color=[f"C{i}" for i in range(len(names))])
-        left.set_xlabel("IQM of expert-normalised score (95% stratified bootstrap CI)"), left.set_title("Every domain and task they share", fontsize=9)
+        left.barh(
+            names,
+            [est[n][0] for n in names],
+            xerr=np.array([[est[n][0] - est[n][1], est[n][2] - est[n][0]] for n in names]).T,
+            color=[f"C{i}" for i in range(len(names))],
+        )
+        (
+            left.set_xlabel("IQM of expert-normalised score (95% stratified bootstrap CI)"),
+            left.set_title("Every domain and task they share", fontsize=9),
+        )
         np.random.seed(seed)
         profiles, cis = rly.create_performance_profile(mats, taus, reps=reps)
         for i, k in enumerate(mats):
             right.plot(taus, profiles[k], color=f"C{i}", label=k)
             right.fill_between(taus, cis[k][0], cis[k][1], color=f"C{i}", alpha=0.15)
-        right.set_xlabel("expert-normalised score τ"), right.set_ylabel("fraction of runs with score > τ"), right.legend(fontsize=7)
-        fig.suptitle(f"Aggregate over {', '.join(shared)}" + (f" (left out, run on fewer settings: {', '.join(left_out)})" if left_out else ""),
-                     fontsize=10), fig.tight_layout()
+        (
+            right.set_xlabel("expert-normalised score τ"),
+            right.set_ylabel("fraction of runs with score > τ"),
+            right.legend(fontsize=7),
+        )
+        (
+            fig.suptitle(
+                f"Aggregate over {', '.join(shared)}"
+                + (f" (left out, run on fewer settings: {', '.join(left_out)})" if left_out else ""),
+                fontsize=10,
+            ),
+            fig.tight_layout(),
+        )
         fig.savefig(os.path.join(out, "aggregate.png"), dpi=100), plt.close(fig)
         written.append("aggregate.png")
     # the fine-tuning recipes: held-out error against steps, mean over seeds
     if curves := recipe_curves(recipe_rows):
         fig, ax = plt.subplots(figsize=(7, 4))
         for i, ((domain, label, recipe), (steps, mse, _)) in enumerate(curves.items()):
-            ax.plot(steps, mse, marker=".", color=f"C{i}", label=f"{label}: {recipe}" + (f" ({domain})" if len({k[0] for k in curves}) > 1 else ""))
-        ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)"), ax.set_yscale("log"), ax.legend(fontsize=6)
+            ax.plot(
+                steps,
+                mse,
+                marker=".",
+                color=f"C{i}",
+                label=f"{label}: {recipe}" + (f" ({domain})" if len({k[0] for k in curves}) > 1 else ""),
+            )
+        (
+            ax.set_xlabel("behaviour-cloning step"),
+            ax.set_ylabel("held-out action MSE (open loop)"),
+            ax.set_yscale("log"),
+            ax.legend(fontsize=6),
+        )
         ax.set_title("Fine-tuning recipes at equal steps (mean over seeds)")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_recipes.png"), dpi=100), plt.close(fig)
         written.append("bc_recipes.png")
@@ -885,7 +1288,9 @@ def animation(videos: list, path: str, seconds: float, fps: float, scale: float)
         rate, frames = float(reader.get_meta_data()["fps"]), []
         for k, frame in enumerate(reader):  # keep only the frames shown
             if len(frames) < n and k >= round(len(frames) * rate / fps):
-                frames.append(Image.fromarray(frame).resize((int(frame.shape[1] * scale), int(frame.shape[0] * scale)), Image.LANCZOS))
+                frames.append(
+                    Image.fromarray(frame).resize((int(frame.shape[1] * scale), int(frame.shape[0] * scale)), Image.LANCZOS)
+                )
         reader.close()
         if not frames:
             raise SystemExit(f"error: {video} has no frames")
@@ -922,9 +1327,11 @@ def dataset_report(folder: str, out: str):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lines = ["| domain | transitions | episodes (ended by termination) | mean episode length | dataset mean return | expert return | "
-             "zero-action return | random return | agents x steps | backend | wall time |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| domain | transitions | episodes (ended by termination) | mean episode length | dataset mean return | expert return | "
+        "zero-action return | random return | agents x steps | backend | wall time |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     paths = [(d, os.path.join(folder, f"{d}.npz")) for d in DOMAINS if os.path.exists(os.path.join(folder, f"{d}.npz"))]
     fig, axes = plt.subplots(1, len(paths), figsize=(4 * len(paths), 3.5), squeeze=False)
     for ax, (domain, path) in zip(axes[0], paths):
@@ -932,19 +1339,25 @@ def dataset_report(folder: str, out: str):
             m = json.loads(str(f["metadata"]))
             lengths, terminated = f["episode_lengths"], int(f["terminals"].sum())
         zero = m.get("zero_action_return")
-        lines.append(f"| {domain} | {m['num_transitions']:,} | {m['num_episodes']} ({terminated}) | {lengths.mean():.0f} | {m['dataset_mean_return']:.0f} | "
-                     f"{m['expert_return']:.0f} | {'-' if zero is None else f'{zero:.0f}'} | {m['random_return']:.0f} | "
-                     f"{len(m['seeds'])} x {m['steps_per_agent']:,} | {m['backend']} | {m['wall_time_s'] / 60:.0f} min |")
+        lines.append(
+            f"| {domain} | {m['num_transitions']:,} | {m['num_episodes']} ({terminated}) | {lengths.mean():.0f} | {m['dataset_mean_return']:.0f} | "
+            f"{m['expert_return']:.0f} | {'-' if zero is None else f'{zero:.0f}'} | {m['random_return']:.0f} | "
+            f"{len(m['seeds'])} x {m['steps_per_agent']:,} | {m['backend']} | {m['wall_time_s'] / 60:.0f} min |"
+        )
         A = len(m["seeds"])
         curve = m["learning_curve"]  # [env steps, returns of the A agents then zero action and random, their lengths]
         steps = np.array([c[0] for c in curve])
         returns = np.array([[np.nan if r is None else r for r in c[1][:A]] for c in curve], dtype=float)
         for a in range(A):
             ax.plot(steps, returns[:, a], color="C0", alpha=0.35, lw=1)
-        ax.plot(steps, np.nanmean(returns, 1), color="C0", marker=".", label=f"SAC, mean of {A} (expert {m['expert_return']:.0f})")
+        ax.plot(
+            steps, np.nanmean(returns, 1), color="C0", marker=".", label=f"SAC, mean of {A} (expert {m['expert_return']:.0f})"
+        )
         for ref, color in (("zero_action_return", "C3"), ("random_return", "C7")):
             if m.get(ref) is not None:
-                ax.axhline(m[ref], color=color, ls="--", lw=1, label=f"{ref.replace('_return', '').replace('_', '-')} {m[ref]:.0f}")
+                ax.axhline(
+                    m[ref], color=color, ls="--", lw=1, label=f"{ref.replace('_return', '').replace('_', '-')} {m[ref]:.0f}"
+                )
         ax.set_title(f"{domain} ({m['backend']})"), ax.set_xlabel("environment steps per agent"), ax.legend(fontsize=7)
     axes[0][0].set_ylabel("deterministic evaluation return")
     os.makedirs(out, exist_ok=True)
@@ -960,7 +1373,9 @@ if __name__ == "__main__":
             raise SystemExit(f"error: --animate takes LABEL=VIDEO pairs of existing files; not one: {bad[0]!r}")
         path = os.path.join(args.out, args.animation_name)
         count = animation(pairs, path, args.animation_seconds, args.animation_fps, args.animation_scale)
-        print(f"{len(pairs)} videos, {count} frames at {args.animation_fps:g} fps -> {path} ({os.path.getsize(path) / 1e6:.2f} MB)")
+        print(
+            f"{len(pairs)} videos, {count} frames at {args.animation_fps:g} fps -> {path} ({os.path.getsize(path) / 1e6:.2f} MB)"
+        )
         raise SystemExit(0)
     if args.datasets:
         if not glob.glob(os.path.join(args.datasets, "*.npz")):
@@ -974,23 +1389,44 @@ if __name__ == "__main__":
     curve_rows, curve_zeroshot = load_runs(args.runs, args.exp_prefix, args.curve_dirs) if args.curve_dirs else ([], [])
     if not rows and not zeroshot:
         raise SystemExit(f"error: no scores.json or zeroshot.json under {args.runs}")
-    prefixes = {**({args.bc_budget: "budget"} if args.bc_budget else {}), **({args.recipe: "recipe"} if args.recipe else {}), **KINDS}
+    prefixes = {
+        **({args.bc_budget: "budget"} if args.bc_budget else {}),
+        **({args.recipe: "recipe"} if args.recipe else {}),
+        **KINDS,
+    }
     kind = [next((k for p, k in prefixes.items() if r["exp_name"].startswith(p)), "study") for r in rows]
-    parts = {want: [r for r, k in zip(rows, kind) if k == want] for want in ("budget", "recipe", "curve", "mlp-tuning", "control", "sensor", "study")}
+    parts = {
+        want: [r for r, k in zip(rows, kind) if k == want]
+        for want in ("budget", "recipe", "curve", "mlp-tuning", "control", "sensor", "study")
+    }
     rows = parts["study"]
     pre = pretraining_runs(args.runs, [*args.run_dirs, *args.curve_dirs])
     points = curve_points(pre, rows + parts["curve"] + curve_rows, zeroshot + curve_zeroshot)
-    diagnostics = {p[1]: embedding_diagnostics(os.path.join(p[1], "checkpoint.pt")) for p in points if os.path.exists(os.path.join(p[1], "checkpoint.pt"))}
+    diagnostics = {
+        p[1]: embedding_diagnostics(os.path.join(p[1], "checkpoint.pt"))
+        for p in points
+        if os.path.exists(os.path.join(p[1], "checkpoint.pt"))
+    }
     os.makedirs(args.out, exist_ok=True)
-    md = (tables(rows, args.reps, args.seed, paper_results(args.paper)) + aggregate_table(rows, args.reps, args.seed) + ("\n" + zeroshot_table(zeroshot) if zeroshot else "") + budget_table(zeroshot)
-          + curve_table(points, diagnostics) + bc_budget_table(parts["budget"], rows) + recipe_table(parts["recipe"], args.reps, args.seed)
-          + mlp_tuning_table(parts["mlp-tuning"], args.reps, args.seed) + control_table(rows, parts["control"], args.reps, args.seed)
-          + sensor_protocol_table(rows, parts["control"], parts["sensor"], args.reps, args.seed))
+    md = (
+        tables(rows, args.reps, args.seed, paper_results(args.paper))
+        + aggregate_table(rows, args.reps, args.seed)
+        + ("\n" + zeroshot_table(zeroshot) if zeroshot else "")
+        + budget_table(zeroshot)
+        + curve_table(points, diagnostics)
+        + bc_budget_table(parts["budget"], rows)
+        + recipe_table(parts["recipe"], args.reps, args.seed)
+        + mlp_tuning_table(parts["mlp-tuning"], args.reps, args.seed)
+        + control_table(rows, parts["control"], args.reps, args.seed)
+        + sensor_protocol_table(rows, parts["control"], parts["sensor"], args.reps, args.seed)
+    )
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(md)
     written = figures(rows, zeroshot, args.out, args.reps, args.seed, parts["budget"], parts["recipe"], points, diagnostics)
     print(md)
-    print(f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len({r['run'] for r in parts['budget']})} downstream budget runs, "
-          f"{len({r['run'] for r in parts['recipe']})} recipe runs, {len(points)} points of the pre-training budget curve, "
-          f"{len(zeroshot)} zero-shot runs -> "
-          f"{os.path.join(args.out, 'tables.md')}, {', '.join(written) or 'no figures'}")
+    print(
+        f"{len(rows)} scores from {len({r['run'] for r in rows})} downstream runs, {len({r['run'] for r in parts['budget']})} downstream budget runs, "
+        f"{len({r['run'] for r in parts['recipe']})} recipe runs, {len(points)} points of the pre-training budget curve, "
+        f"{len(zeroshot)} zero-shot runs -> "
+        f"{os.path.join(args.out, 'tables.md')}, {', '.join(written) or 'no figures'}"
+    )

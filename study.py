@@ -39,11 +39,17 @@ def pretraining_scripts(folder: str) -> dict:
     found = {}
     for path in sorted(glob.glob(os.path.join(folder, "pasta_*.py"))):
         for node in ast.parse(open(path).read()).body:
-            names = [getattr(t, "id", None) for t in node.targets[0].elts] if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple) else []
+            names = (
+                [getattr(t, "id", None) for t in node.targets[0].elts]
+                if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Tuple)
+                else []
+            )
             if names[:2] == ["OBJECTIVE", "TOKENIZATION"]:
                 objective, tokenization = ast.literal_eval(node.value)[:2]
                 if objective in found:
-                    raise SystemExit(f"error: {os.path.basename(path)} and {found[objective][0]} both pre-train objective {objective!r}")
+                    raise SystemExit(
+                        f"error: {os.path.basename(path)} and {found[objective][0]} both pre-train objective {objective!r}"
+                    )
                 found[objective] = (os.path.basename(path), tokenization)
     rank = {o: i for i, o in enumerate(PAPER_OBJECTIVES)}
     return {o: found[o] for o in sorted(found, key=lambda o: (rank.get(o, len(rank)), o))}
@@ -127,60 +133,304 @@ class Args:
     """resources of the report job"""
 
 
-STANDARD_RECIPE = ["--lr-schedule", "cosine", "--warmup-fraction", "0.05", "--grad-clip", "1.0", "--weight-decay", "0.01", "--adam-betas", "0.9", "0.95"]
+STANDARD_RECIPE = [
+    "--lr-schedule",
+    "cosine",
+    "--warmup-fraction",
+    "0.05",
+    "--grad-clip",
+    "1.0",
+    "--weight-decay",
+    "0.01",
+    "--adam-betas",
+    "0.9",
+    "0.95",
+]
 RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's constant Adam, then a warm-up + cosine schedule, alone and with more
     "constant": [],
     "cosine": STANDARD_RECIPE,
     "cosine-head-lr": STANDARD_RECIPE + ["--head-lr", "1e-3"],
     "cosine-dropout": STANDARD_RECIPE + ["--dropout", "0.1"],
-    "cosine-mask-past-actions": STANDARD_RECIPE + ["--past-actions", "mask"],  # the remedy for the own-action gap: no past action is read
+    "cosine-mask-past-actions": STANDARD_RECIPE
+    + ["--past-actions", "mask"],  # the remedy for the own-action gap: no past action is read
 }
 
-BC_RECIPE = RECIPES["cosine"]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
-MLP_TUNING = (2, 3)  # hidden layers of 256 the raw MLP is tried with on each domain (the paper tuned its MLP per domain and task)
-MLP_LAYERS = {"hopper": 3, "halfcheetah": 3, "walker2d": 2, "ant": 3}  # domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
+BC_RECIPE = RECIPES[
+    "cosine"
+]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
+MLP_TUNING = (
+    2,
+    3,
+)  # hidden layers of 256 the raw MLP is tried with on each domain (the paper tuned its MLP per domain and task)
+MLP_LAYERS = {
+    "hopper": 3,
+    "halfcheetah": 3,
+    "walker2d": 2,
+    "ant": 3,
+}  # domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
 BC_STEPS = 6000  # the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000); bc-budget checks them against twice as many
 
 BUDGETS = {
-    "demo": {"pretrain": ["--epochs", "4"],  # --epochs: replaced by the budget curve's verdict (study_epochs) wherever a scale has a curve
-             "zeroshot": ["--num-samples", "64"], "budget": (2500, 500),
-             "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
-                 "bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "20", "--num-eval-envs", "16", "--val-interval", "1000", "--save-model"],
-                 "bc probe": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16", "--val-interval", "1000",
-                              "--val-samples", "512", "--save-model", *BC_RECIPE],
-                 "bc trained": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
-                                str(BC_STEPS // 30), "--val-samples", "512", "--save-model", *BC_RECIPE],
-                 "bc mlp tuning": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "5", "--num-eval-envs", "16", "--val-interval", "1000",
-                                   "--no-sensor-failure", "--no-dynamics-change"],  # the MLP's budget, 5 seeds, the standard task
-                 "bc mlp equal budget": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "16", "--val-interval",
-                                         str(BC_STEPS // 30), "--save-model"],  # the MLP's recipe at the transformers' steps and batch
-                 "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16"],
-                 "td3bc trained": None},  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
-             "curve": (4, 8, 16, 32),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; the study's: study_epochs
-             "curve-bc": ["--num-steps", str(BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--val-interval", str(BC_STEPS // 30),
-                          "--val-samples", "512", "--save-model", *BC_RECIPE],  # "bc trained", seed 1
-             "bc-budget": ["--num-steps", str(2 * BC_STEPS), "--batch-size", "64", "--seeds", "1", "--num-eval-envs", "16", "--no-sensor-failure",
-                           "--no-dynamics-change", "--val-interval", str(BC_STEPS // 15), "--val-samples", "512", *BC_RECIPE],
-             "recipe": (["--num-steps", "1500", "--batch-size", "64", "--seeds", "3", "--num-eval-envs", "8", "--no-sensor-failure", "--no-dynamics-change",
-                         "--val-interval", "100", "--val-samples", "512"], RECIPES)},
-    "paper": {"pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"], "zeroshot": ["--num-samples", "2048"],
-              "budget": (100000, 10000),
-              "downstream": {f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
-                             for s, n in (("bc", "80000"), ("td3bc", "140000")) for p in ("mlp", "probe", "trained")},
-              "bc-budget": ["--num-steps", "160000", "--batch-size", "1024", "--seeds", "1", "--num-eval-envs", "256", "--no-sensor-failure",
-                            "--no-dynamics-change", "--val-interval", "2000"],  # twice the paper's BC steps
-              "recipe": None, "curve": None},  # None: not run (the paper's BC recipe is given; its pre-training budget too)
-    "smoke": {"pretrain": ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "8", "--eval-batches", "1", "--epochs", "0.05",
-                           "--wandb-mode", "disabled"],
-              "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"], "budget": (4, 2),
-              "downstream": {f"{s} {p}": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "2", "--seeds", "2", "--episode-length", "20",
-                                          "--wandb-mode", "disabled"] for s in ("bc", "td3bc") for p in ("mlp", "probe", "trained")},
-              "bc-budget": ["--num-steps", "10", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
-                            "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"],
-              "recipe": (["--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "1", "--episode-length", "20", "--no-sensor-failure",
-                          "--no-dynamics-change", "--val-interval", "2", "--wandb-mode", "disabled"], {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")}),
-              "curve": (0.025, 0.05), "curve-bc": ["--num-steps", "5", "--batch-size", "8", "--num-eval-envs", "1", "--seeds", "1", "--episode-length", "20",
-                                                 "--wandb-mode", "disabled"]},
+    "demo": {
+        "pretrain": [
+            "--epochs",
+            "4",
+        ],  # --epochs: replaced by the budget curve's verdict (study_epochs) wherever a scale has a curve
+        "zeroshot": ["--num-samples", "64"],
+        "budget": (2500, 500),
+        "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
+            "bc mlp": [
+                "--num-steps",
+                "20000",
+                "--batch-size",
+                "256",
+                "--seeds",
+                "20",
+                "--num-eval-envs",
+                "16",
+                "--val-interval",
+                "1000",
+                "--save-model",
+            ],
+            "bc probe": [
+                "--num-steps",
+                "20000",
+                "--batch-size",
+                "256",
+                "--seeds",
+                "3",
+                "--num-eval-envs",
+                "16",
+                "--val-interval",
+                "1000",
+                "--val-samples",
+                "512",
+                "--save-model",
+                *BC_RECIPE,
+            ],
+            "bc trained": [
+                "--num-steps",
+                str(BC_STEPS),
+                "--batch-size",
+                "64",
+                "--seeds",
+                "3",
+                "--num-eval-envs",
+                "16",
+                "--val-interval",
+                str(BC_STEPS // 30),
+                "--val-samples",
+                "512",
+                "--save-model",
+                *BC_RECIPE,
+            ],
+            "bc mlp tuning": [
+                "--num-steps",
+                "20000",
+                "--batch-size",
+                "256",
+                "--seeds",
+                "5",
+                "--num-eval-envs",
+                "16",
+                "--val-interval",
+                "1000",
+                "--no-sensor-failure",
+                "--no-dynamics-change",
+            ],  # the MLP's budget, 5 seeds, the standard task
+            "bc mlp equal budget": [
+                "--num-steps",
+                str(BC_STEPS),
+                "--batch-size",
+                "64",
+                "--seeds",
+                "3",
+                "--num-eval-envs",
+                "16",
+                "--val-interval",
+                str(BC_STEPS // 30),
+                "--save-model",
+            ],  # the MLP's recipe at the transformers' steps and batch
+            "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16"],
+            "td3bc trained": None,
+        },  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+        "curve": (
+            4,
+            8,
+            16,
+            32,
+        ),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; the study's: study_epochs
+        "curve-bc": [
+            "--num-steps",
+            str(BC_STEPS),
+            "--batch-size",
+            "64",
+            "--seeds",
+            "1",
+            "--num-eval-envs",
+            "16",
+            "--val-interval",
+            str(BC_STEPS // 30),
+            "--val-samples",
+            "512",
+            "--save-model",
+            *BC_RECIPE,
+        ],  # "bc trained", seed 1
+        "bc-budget": [
+            "--num-steps",
+            str(2 * BC_STEPS),
+            "--batch-size",
+            "64",
+            "--seeds",
+            "1",
+            "--num-eval-envs",
+            "16",
+            "--no-sensor-failure",
+            "--no-dynamics-change",
+            "--val-interval",
+            str(BC_STEPS // 15),
+            "--val-samples",
+            "512",
+            *BC_RECIPE,
+        ],
+        "recipe": (
+            [
+                "--num-steps",
+                "1500",
+                "--batch-size",
+                "64",
+                "--seeds",
+                "3",
+                "--num-eval-envs",
+                "8",
+                "--no-sensor-failure",
+                "--no-dynamics-change",
+                "--val-interval",
+                "100",
+                "--val-samples",
+                "512",
+            ],
+            RECIPES,
+        ),
+    },
+    "paper": {
+        "pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
+        "zeroshot": ["--num-samples", "2048"],
+        "budget": (100000, 10000),
+        "downstream": {
+            f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
+            for s, n in (("bc", "80000"), ("td3bc", "140000"))
+            for p in ("mlp", "probe", "trained")
+        },
+        "bc-budget": [
+            "--num-steps",
+            "160000",
+            "--batch-size",
+            "1024",
+            "--seeds",
+            "1",
+            "--num-eval-envs",
+            "256",
+            "--no-sensor-failure",
+            "--no-dynamics-change",
+            "--val-interval",
+            "2000",
+        ],  # twice the paper's BC steps
+        "recipe": None,
+        "curve": None,
+    },  # None: not run (the paper's BC recipe is given; its pre-training budget too)
+    "smoke": {
+        "pretrain": [
+            "--n-layer",
+            "1",
+            "--n-head",
+            "2",
+            "--n-embd",
+            "32",
+            "--batch-size",
+            "8",
+            "--eval-batches",
+            "1",
+            "--epochs",
+            "0.05",
+            "--wandb-mode",
+            "disabled",
+        ],
+        "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"],
+        "budget": (4, 2),
+        "downstream": {
+            f"{s} {p}": [
+                "--num-steps",
+                "5",
+                "--batch-size",
+                "8",
+                "--num-eval-envs",
+                "2",
+                "--seeds",
+                "2",
+                "--episode-length",
+                "20",
+                "--wandb-mode",
+                "disabled",
+            ]
+            for s in ("bc", "td3bc")
+            for p in ("mlp", "probe", "trained")
+        },
+        "bc-budget": [
+            "--num-steps",
+            "10",
+            "--batch-size",
+            "8",
+            "--seeds",
+            "1",
+            "--num-eval-envs",
+            "1",
+            "--episode-length",
+            "20",
+            "--no-sensor-failure",
+            "--no-dynamics-change",
+            "--val-interval",
+            "2",
+            "--wandb-mode",
+            "disabled",
+        ],
+        "recipe": (
+            [
+                "--num-steps",
+                "6",
+                "--batch-size",
+                "8",
+                "--seeds",
+                "1",
+                "--num-eval-envs",
+                "1",
+                "--episode-length",
+                "20",
+                "--no-sensor-failure",
+                "--no-dynamics-change",
+                "--val-interval",
+                "2",
+                "--wandb-mode",
+                "disabled",
+            ],
+            {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")},
+        ),
+        "curve": (0.025, 0.05),
+        "curve-bc": [
+            "--num-steps",
+            "5",
+            "--batch-size",
+            "8",
+            "--num-eval-envs",
+            "1",
+            "--seeds",
+            "1",
+            "--episode-length",
+            "20",
+            "--wandb-mode",
+            "disabled",
+        ],
+    },
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
 
 
@@ -193,9 +443,11 @@ def script(name: str) -> str:
 def matched_epochs(data_dir: str, domain: str, epochs: float) -> float:
     """Epochs of one domain's data that give as many optimizer steps as `epochs` of all four domains:
     single-domain pre-training gets the multi-domain model's compute, so Table 2 compares data, not budget."""
+
     def tokens(d):
         with np.load(os.path.join(data_dir, f"{d}.npz")) as f:
             return json.loads(str(f["metadata"]))["num_transitions"] * DOMAINS[d].step_len
+
     return round(epochs * sum(tokens(d) for d in DOMAINS) / tokens(domain), 2)
 
 
@@ -206,8 +458,18 @@ def find_run(runs_dir: str, exp_name: str, prefix: str = "*"):
     return found[-1] if found else None
 
 
-IGNORED = {"exp_name", "runs_dir", "resume", "wandb_mode", "wandb_project", "wandb_entity", "compile", "cache_gb", "save_interval",
-           "env_chunk"}  # change no result (env_chunk: the rollouts' float rounding only)
+IGNORED = {
+    "exp_name",
+    "runs_dir",
+    "resume",
+    "wandb_mode",
+    "wandb_project",
+    "wandb_entity",
+    "compile",
+    "cache_gb",
+    "save_interval",
+    "env_chunk",
+}  # change no result (env_chunk: the rollouts' float rounding only)
 
 
 @functools.lru_cache(maxsize=None)
@@ -241,7 +503,9 @@ def command_args(cmd: list) -> dict:
             i += 1
         if not values:  # a boolean flag
             name, values = (name[3:], False) if name.startswith("no_") and name[3:] in defaults else (name, True)
-        out[name] = values if isinstance(values, bool) or len(values) > 1 or isinstance(defaults.get(name), tuple) else values[0]
+        out[name] = (
+            values if isinstance(values, bool) or len(values) > 1 or isinstance(defaults.get(name), tuple) else values[0]
+        )
     return out
 
 
@@ -297,8 +561,14 @@ def match_run(runs_dir: str, exp_name: str, cmd: list, ignore=(), holding=""):
     for run in reversed(runs):
         if (not holding or os.path.exists(os.path.join(run, holding))) and first_difference(run, cmd, ignore) is None:
             return run, ""
-    named = find_run(runs_dir, exp_name, cmd[cmd.index("--domain") + 1] if "--domain" in cmd else "*")  # another domain's run is not stale
-    return None, (f"stale: {os.path.basename(named)} was made differently ({first_difference(named, cmd, ignore)}); a new run is planned" if named else "")
+    named = find_run(
+        runs_dir, exp_name, cmd[cmd.index("--domain") + 1] if "--domain" in cmd else "*"
+    )  # another domain's run is not stale
+    return None, (
+        f"stale: {os.path.basename(named)} was made differently ({first_difference(named, cmd, ignore)}); a new run is planned"
+        if named
+        else ""
+    )
 
 
 def downstream_step(run, cmd: list):
@@ -323,7 +593,11 @@ def pretrain_state(run_dir):
     if run_dir is None or not os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
         return "todo"
     total = json.load(open(os.path.join(run_dir, "config.json")))["total_steps"]
-    lines = open(os.path.join(run_dir, "metrics.jsonl")).read().splitlines() if os.path.exists(os.path.join(run_dir, "metrics.jsonl")) else []
+    lines = (
+        open(os.path.join(run_dir, "metrics.jsonl")).read().splitlines()
+        if os.path.exists(os.path.join(run_dir, "metrics.jsonl"))
+        else []
+    )
     return "done" if lines and json.loads(lines[-1])["step"] >= total else "partial"
 
 
@@ -374,7 +648,19 @@ def pretrain_command(args: Args, obj: str, dom: str, epochs) -> list:
     flags = list(BUDGETS[args.scale]["pretrain"])
     flags[flags.index("--epochs") + 1] = str(epochs)
     exp = f"study-{obj}-{'multi' if dom == 'all' else dom}-{tag(epochs)}"
-    return [sys.executable, script(PRETRAIN[obj]), "--domains", dom, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir, *flags]
+    return [
+        sys.executable,
+        script(PRETRAIN[obj]),
+        "--domains",
+        dom,
+        "--data-dir",
+        args.data_dir,
+        "--exp-name",
+        exp,
+        "--runs-dir",
+        args.runs_dir,
+        *flags,
+    ]
 
 
 def final_val_loss(run):
@@ -392,8 +678,15 @@ def bc_held_out(runs_dir: str, checkpoint: str, domain: str, num_steps: int = BC
             continue
         record = json.load(open(found[0]))
         a = record.get("args") or json.load(open(path)).get("args", {})
-        if (a.get("checkpoint") and same(checkpoint, a["checkpoint"]) and a.get("finetune") == "full" and a.get("baseline") == "none"
-                and a.get("domain", record.get("domain")) == domain and a.get("num_steps") == num_steps and not a.get("load_model")):
+        if (
+            a.get("checkpoint")
+            and same(checkpoint, a["checkpoint"])
+            and a.get("finetune") == "full"
+            and a.get("baseline") == "none"
+            and a.get("domain", record.get("domain")) == domain
+            and a.get("num_steps") == num_steps
+            and not a.get("load_model")
+        ):
             errors = [s["held_out_mse"] for s in record["scores"] if s["seed"] == 1 and s.get("held_out_mse") is not None]
             if errors:
                 return errors[0]
@@ -407,7 +700,9 @@ def bc_doubled(args: Args, b: dict, domain: str, checkpoint) -> bool:
     if not checkpoint or not b.get("bc-budget") or not b["downstream"].get("bc trained"):
         return False
     steps = lambda flags: int(flags[flags.index("--num-steps") + 1])  # noqa: E731
-    short, long = (bc_held_out(args.runs_dir, checkpoint, domain, steps(f)) for f in (b["downstream"]["bc trained"], b["bc-budget"]))
+    short, long = (
+        bc_held_out(args.runs_dir, checkpoint, domain, steps(f)) for f in (b["downstream"]["bc trained"], b["bc-budget"])
+    )
     return None not in (short, long) and long <= 0.95 * short
 
 
@@ -428,7 +723,12 @@ def curve_flat(args: Args, e1, e2):
         run, _ = match_run(args.runs_dir, "", pretrain_command(args, "c-bert", "all", epochs))
         if run is None or pretrain_state(run) != "done":
             return None
-        points.append((final_val_loss(run), bc_held_out(args.runs_dir, os.path.join(run, "checkpoint.pt"), args.detail_domains.split(",")[0])))
+        points.append(
+            (
+                final_val_loss(run),
+                bc_held_out(args.runs_dir, os.path.join(run, "checkpoint.pt"), args.detail_domains.split(",")[0]),
+            )
+        )
     (ce1, bc1), (ce2, bc2) = points
     if None not in (ce1, ce2) and ce2 <= ce1 * 0.98:
         return False
@@ -442,7 +742,9 @@ def with_folders(args: Args) -> Args:
     import dataclasses
 
     own = "" if args.scale == "demo" else f"_{args.scale}"
-    return dataclasses.replace(args, runs_dir=args.runs_dir or f"study_runs{own}", report_dir=args.report_dir or f"report{own}")
+    return dataclasses.replace(
+        args, runs_dir=args.runs_dir or f"study_runs{own}", report_dir=args.report_dir or f"report{own}"
+    )
 
 
 def plan(args: Args):
@@ -463,146 +765,416 @@ def plan(args: Args):
         run, note = match_run(runs_dir, cmd[cmd.index("--exp-name") + 1], cmd)
         state = pretrain_state(run)
         if always or state == "done":
-            steps.append(Step(name, cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, [], "pretrain", run, note))
-            checkpoints[(obj, dom, str(epochs))] = os.path.join(run, "checkpoint.pt") if run else f"<{cmd[cmd.index('--exp-name') + 1]} checkpoint>"
+            steps.append(
+                Step(
+                    name,
+                    cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []),
+                    state,
+                    [],
+                    "pretrain",
+                    run,
+                    note,
+                )
+            )
+            checkpoints[(obj, dom, str(epochs))] = (
+                os.path.join(run, "checkpoint.pt") if run else f"<{cmd[cmd.index('--exp-name') + 1]} checkpoint>"
+            )
 
     def zeroshot(key, exp, name, needs):
-        cmd = [sys.executable, script("zeroshot_eval.py"), "--checkpoint", checkpoints[key], "--exp-name", exp, "--runs-dir", runs_dir, *b["zeroshot"]]
+        cmd = [
+            sys.executable,
+            script("zeroshot_eval.py"),
+            "--checkpoint",
+            checkpoints[key],
+            "--exp-name",
+            exp,
+            "--runs-dir",
+            runs_dir,
+            *b["zeroshot"],
+        ]
         run, note = match_run(runs_dir, exp, cmd)
-        steps.append(Step(name, cmd, "done" if run and os.path.exists(os.path.join(run, "zeroshot.json")) else "todo", needs, "zeroshot", run, note))
+        steps.append(
+            Step(
+                name,
+                cmd,
+                "done" if run and os.path.exists(os.path.join(run, "zeroshot.json")) else "todo",
+                needs,
+                "zeroshot",
+                run,
+                note,
+            )
+        )
 
     def downstream(name, script_name, domain, exp, finetune, baseline, budget, key, needs, also=None):
         """`also`: another budget whose finished run holds this step's (the study's 3-seed run holds the curve's seed 1)."""
+
         def make(flags):
-            return [sys.executable, script(script_name), "--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
-                    "--finetune", finetune, "--baseline", baseline, *flags] + (["--checkpoint", checkpoints[key]] if key else [])
+            return [
+                sys.executable,
+                script(script_name),
+                "--domain",
+                domain,
+                "--data-dir",
+                args.data_dir,
+                "--exp-name",
+                exp,
+                "--runs-dir",
+                runs_dir,
+                "--finetune",
+                finetune,
+                "--baseline",
+                baseline,
+                *flags,
+            ] + (["--checkpoint", checkpoints[key]] if key else [])
 
         plain, ignore = make(budget), {"checkpoint"} if baseline == "scratch" else ()  # scratch reads only the architecture
         run, note = match_run(runs_dir, exp, plain, ignore)
-        if run is None and also and (other := match_run(runs_dir, "", make(also))[0]) and downstream_step(other, make(also))[1] == "done":
+        if (
+            run is None
+            and also
+            and (other := match_run(runs_dir, "", make(also))[0])
+            and downstream_step(other, make(also))[1] == "done"
+        ):
             run, note = other, ""
         cmd, state = downstream_step(run, plain)
-        if state == "partial" and (finished := match_run(runs_dir, exp, plain, ignore, holding="scores.json")[0]):  # a run again does not hide the finished one
-            steps.append(Step(name, plain, "done", needs, "downstream", finished, f"done; {os.path.basename(run)}, a newer run of its command, is unfinished "
-                              "(python study.py --rerun-for-policies resumes it)", newer=run))
+        if state == "partial" and (
+            finished := match_run(runs_dir, exp, plain, ignore, holding="scores.json")[0]
+        ):  # a run again does not hide the finished one
+            steps.append(
+                Step(
+                    name,
+                    plain,
+                    "done",
+                    needs,
+                    "downstream",
+                    finished,
+                    f"done; {os.path.basename(run)}, a newer run of its command, is unfinished "
+                    "(python study.py --rerun-for-policies resumes it)",
+                    newer=run,
+                )
+            )
             return
         steps.append(Step(name, cmd, state, needs, "downstream", run, note))
 
     for obj in objectives:
         pretrain(obj, "all", epochs_study, f"pretrain {obj} on all", "pretrain" in tasks)
-        for d in (domains if obj == "c-bert" and "single-domain" in tasks else []):
-            found = os.path.exists(os.path.join(args.data_dir, f"{d}.npz"))  # single-domain pre-training gets the multi-domain model's steps
-            pretrain(obj, d, matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study, f"pretrain {obj} on {d}", "pretrain" in tasks)
+        for d in domains if obj == "c-bert" and "single-domain" in tasks else []:
+            found = os.path.exists(
+                os.path.join(args.data_dir, f"{d}.npz")
+            )  # single-domain pre-training gets the multi-domain model's steps
+            pretrain(
+                obj,
+                d,
+                matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study,
+                f"pretrain {obj} on {d}",
+                "pretrain" in tasks,
+            )
     curve = []  # the pre-training budget curve: C-BERT at each budget (the study's own budget is its run above), the last only if not flat before it
     if "pretrain-budget" in tasks and "c-bert" in PRETRAIN:
         curve = [e for e in budgets if str(e) != epochs_study]
     for epochs in curve:
         pretrain("c-bert", "all", epochs, f"pretrain c-bert budget {epochs} epochs")
     total, every = b["budget"]
-    for obj in [o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks]:  # one longer run, its checkpoints kept
+    for obj in [
+        o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks
+    ]:  # one longer run, its checkpoints kept
         exp = f"study-budget-{obj}"
-        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir,
-               *b["pretrain"], "--steps", str(total), "--save-interval", str(every), "--keep-checkpoints", "--eval-interval", str(math.gcd(100, every))]
+        cmd = [
+            sys.executable,
+            script(PRETRAIN[obj]),
+            "--domains",
+            "all",
+            "--data-dir",
+            args.data_dir,
+            "--exp-name",
+            exp,
+            "--runs-dir",
+            runs_dir,
+            *b["pretrain"],
+            "--steps",
+            str(total),
+            "--save-interval",
+            str(every),
+            "--keep-checkpoints",
+            "--eval-interval",
+            str(math.gcd(100, every)),
+        ]
         run, note = match_run(runs_dir, exp, cmd)
         state = pretrain_state(run)
-        steps.append(Step(f"pretrain {obj} budget", cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []), state, [],
-                          "pretrain", run, note))
+        steps.append(
+            Step(
+                f"pretrain {obj} budget",
+                cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []),
+                state,
+                [],
+                "pretrain",
+                run,
+                note,
+            )
+        )
         for k in [*range(every, total, every), total]:
-            checkpoints[(obj, "budget", str(k))] = os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>"
-            zeroshot((obj, "budget", str(k)), f"study-budget-zeroshot-{obj}-{k}", f"zero-shot {obj} budget step {k}", [f"pretrain {obj} budget"])
+            checkpoints[(obj, "budget", str(k))] = (
+                os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>"
+            )
+            zeroshot(
+                (obj, "budget", str(k)),
+                f"study-budget-zeroshot-{obj}-{k}",
+                f"zero-shot {obj} budget step {k}",
+                [f"pretrain {obj} budget"],
+            )
     for obj, dom, epochs in [k for k in checkpoints if k[1] != "budget"]:
         if obj == "c-bert" and dom == "all" and epochs != epochs_study:
-            zeroshot((obj, dom, epochs), f"study-zeroshot-{obj}-{dom}-{tag(epochs)}", f"zero-shot c-bert budget {epochs} epochs",
-                     [f"pretrain c-bert budget {epochs} epochs"])
+            zeroshot(
+                (obj, dom, epochs),
+                f"study-zeroshot-{obj}-{dom}-{tag(epochs)}",
+                f"zero-shot c-bert budget {epochs} epochs",
+                [f"pretrain c-bert budget {epochs} epochs"],
+            )
         elif "zeroshot" in tasks:
-            zeroshot((obj, dom, epochs), f"study-zeroshot-{obj}-{dom}-{tag(epochs)}", f"zero-shot {obj} ({dom})", [f"pretrain {obj} on {dom}"])
+            zeroshot(
+                (obj, dom, epochs),
+                f"study-zeroshot-{obj}-{dom}-{tag(epochs)}",
+                f"zero-shot {obj} ({dom})",
+                [f"pretrain {obj} on {dom}"],
+            )
     for d in domains:
-        double = bc_doubled(args, b, d, checkpoints.get(("c-bert", "all", epochs_study)))  # this domain's transformers train twice the steps
-        first, wait = len(steps), set()  # wait: this domain's steps whose steps the check decides, C-BERT full's own aside (the check compares with it)
+        double = bc_doubled(
+            args, b, d, checkpoints.get(("c-bert", "all", epochs_study))
+        )  # this domain's transformers train twice the steps
+        first, wait = (
+            len(steps),
+            set(),
+        )  # wait: this domain's steps whose steps the check decides, C-BERT full's own aside (the check compares with it)
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
-        jobs += [("downstream_bc.py", "c-bert", d, "full", "none"), ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
-                 ("downstream_bc.py", None, None, "full", "mlp")]  # Table 2 (with --tasks single-domain), Figure 3b
-        jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []  # the representation control
-        jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [("downstream_td3bc.py", None, None, "full", "mlp")]
+        jobs += [
+            ("downstream_bc.py", "c-bert", d, "full", "none"),
+            ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
+            ("downstream_bc.py", None, None, "full", "mlp"),
+        ]  # Table 2 (with --tasks single-domain), Figure 3b
+        jobs += (
+            [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []
+        )  # the representation control
+        jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [
+            ("downstream_td3bc.py", None, None, "full", "mlp")
+        ]
         if d not in detail:  # Table 1's policies only
-            jobs = [j for j in jobs if j[4] == "mlp" or (j[1] in ("c-bert", "mtm") and j[2] == "all" and j[3] == "full" and j[4] == "none")]
+            jobs = [
+                j
+                for j in jobs
+                if j[4] == "mlp" or (j[1] in ("c-bert", "mtm") and j[2] == "all" and j[3] == "full" and j[4] == "none")
+            ]
         for name, obj, dom, ft, baseline in jobs:
-            task = name[len("downstream_"):-3]
-            budget = b["downstream"][f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"]  # the random-feature control is a probe
+            task = name[len("downstream_") : -3]
+            budget = b["downstream"][
+                f"{task} {'mlp' if baseline == 'mlp' else 'probe' if ft == 'probe' else 'trained'}"
+            ]  # the random-feature control is a probe
             checked = task == "bc" and budget and budget is b["downstream"].get("bc trained")
             if checked and double:
                 budget = doubled(budget, b["bc-budget"])  # this domain's bc-budget check asked for twice the steps
             if budget and name == "downstream_bc.py" and baseline == "mlp" and d in MLP_LAYERS:
                 budget = [*budget, "--mlp-layers", str(MLP_LAYERS[d])]
-            key = None if baseline == "mlp" else next((k for k in checkpoints if k[:2] == (obj, dom) and (dom != "all" or k[2] == epochs_study)), "missing")
+            key = (
+                None
+                if baseline == "mlp"
+                else next(
+                    (k for k in checkpoints if k[:2] == (obj, dom) and (dom != "all" or k[2] == epochs_study)), "missing"
+                )
+            )
             if task not in tasks or budget is None or key == "missing":
                 continue
             policy = baseline if baseline != "none" else f"{obj}-{dom}-{tag(key[2])}-{ft}"
             step_name = f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}"
             if checked and step_name != f"downstream_bc {d}: c-bert (all, full)":
                 wait.add(step_name)
-            downstream(step_name, name, d, f"study-{task}-{policy}", ft, baseline, budget, key, [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"])
-        for layers in MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ():  # the MLP's depth, chosen per domain
-            downstream(f"downstream_bc {d}: mlp tuning {layers} x 256", "downstream_bc.py", d, f"study-bc-mlp-tuning-{layers}x256", "full", "mlp",
-                       [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers), "--mlp-hidden", "256"], None, [])
-        if "bc" in tasks and b["downstream"].get("bc mlp equal budget"):  # the MLP at the transformers' samples: how much of its lead is its budget
-            equal = doubled(b["downstream"]["bc mlp equal budget"], b["bc-budget"]) if double else b["downstream"]["bc mlp equal budget"]
-            downstream(f"downstream_bc {d}: mlp at the transformers' budget", "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp",
-                       equal + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []), None, [])
+            downstream(
+                step_name,
+                name,
+                d,
+                f"study-{task}-{policy}",
+                ft,
+                baseline,
+                budget,
+                key,
+                [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"],
+            )
+        for layers in (
+            MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ()
+        ):  # the MLP's depth, chosen per domain
+            downstream(
+                f"downstream_bc {d}: mlp tuning {layers} x 256",
+                "downstream_bc.py",
+                d,
+                f"study-bc-mlp-tuning-{layers}x256",
+                "full",
+                "mlp",
+                [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers), "--mlp-hidden", "256"],
+                None,
+                [],
+            )
+        if "bc" in tasks and b["downstream"].get(
+            "bc mlp equal budget"
+        ):  # the MLP at the transformers' samples: how much of its lead is its budget
+            equal = (
+                doubled(b["downstream"]["bc mlp equal budget"], b["bc-budget"])
+                if double
+                else b["downstream"]["bc mlp equal budget"]
+            )
+            downstream(
+                f"downstream_bc {d}: mlp at the transformers' budget",
+                "downstream_bc.py",
+                d,
+                "study-bc-mlp-equal-budget",
+                "full",
+                "mlp",
+                equal + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []),
+                None,
+                [],
+            )
             wait.add(f"downstream_bc {d}: mlp at the transformers' budget")
-        for epochs in curve if d == args.detail_domains.split(",")[0] else ():  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
-            downstream(f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)", "downstream_bc.py", d, f"study-pretrain-budget-bc-{tag(epochs)}", "full",
-                       "none", b["curve-bc"], ("c-bert", "all", str(epochs)), [f"pretrain c-bert budget {epochs} epochs"], also=b["downstream"]["bc trained"])
+        for epochs in (
+            curve if d == args.detail_domains.split(",")[0] else ()
+        ):  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
+            downstream(
+                f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)",
+                "downstream_bc.py",
+                d,
+                f"study-pretrain-budget-bc-{tag(epochs)}",
+                "full",
+                "none",
+                b["curve-bc"],
+                ("c-bert", "all", str(epochs)),
+                [f"pretrain c-bert budget {epochs} epochs"],
+                also=b["downstream"]["bc trained"],
+            )
         key = ("c-bert", "all", epochs_study)
         if key in checkpoints and "bc-budget" in tasks:  # twice the BC steps, one seed: is the budget flat?
             for baseline in ("none", "scratch") if d in detail else ("none",):
                 exp = f"study-bc-budget-{'c-bert-' + tag(epochs_study) + '-full' if baseline == 'none' else baseline}"
-                downstream(f"downstream_bc {d} budget: {'c-bert (all, full)' if baseline == 'none' else baseline}", "downstream_bc.py", d, exp, "full", baseline,
-                           b["bc-budget"], key, ["pretrain c-bert on all"])
+                downstream(
+                    f"downstream_bc {d} budget: {'c-bert (all, full)' if baseline == 'none' else baseline}",
+                    "downstream_bc.py",
+                    d,
+                    exp,
+                    "full",
+                    baseline,
+                    b["bc-budget"],
+                    key,
+                    ["pretrain c-bert on all"],
+                )
         if key in checkpoints and "recipe" in tasks and b["recipe"]:  # the fine-tuning recipes at equal steps
             flags, recipes = b["recipe"]
             for recipe, extra in recipes.items():
-                downstream(f"downstream_bc {d} recipe: {recipe}", "downstream_bc.py", d, f"study-recipe-{recipe}", "full", "none", [*flags, *extra], key,
-                           ["pretrain c-bert on all"])
-        verdict = [n for n in (f"downstream_bc {d} budget: c-bert (all, full)", f"downstream_bc {d}: c-bert (all, full)") if any(st.name == n for st in steps[first:])]
+                downstream(
+                    f"downstream_bc {d} recipe: {recipe}",
+                    "downstream_bc.py",
+                    d,
+                    f"study-recipe-{recipe}",
+                    "full",
+                    "none",
+                    [*flags, *extra],
+                    key,
+                    ["pretrain c-bert on all"],
+                )
+        verdict = [
+            n
+            for n in (f"downstream_bc {d} budget: c-bert (all, full)", f"downstream_bc {d}: c-bert (all, full)")
+            if any(st.name == n for st in steps[first:])
+        ]
         if len(verdict) == 2:  # the check's verdict reads both runs: a launcher starts the steps it decides only once it is in
             steps[first:] = [st._replace(needs=[*st.needs, *verdict]) if st.name in wait else st for st in steps[first:]]
-    if "sensor-protocol" in tasks:  # the saved BC policies evaluated with a failed sensor reading its dataset mean, or MASK (component level)
-        for st in [st for st in steps if st.stage == "downstream" and st.name.startswith("downstream_bc ") and "--save-model" in st.command
-                   and ": " in st.name and " budget" not in st.name.split(":")[0]]:
+    if (
+        "sensor-protocol" in tasks
+    ):  # the saved BC policies evaluated with a failed sensor reading its dataset mean, or MASK (component level)
+        for st in [
+            st
+            for st in steps
+            if st.stage == "downstream"
+            and st.name.startswith("downstream_bc ")
+            and "--save-model" in st.command
+            and ": " in st.name
+            and " budget" not in st.name.split(":")[0]
+        ]:
             cmd = [c for c in st.command]
             if "--resume" in cmd:
-                del cmd[cmd.index("--resume"): cmd.index("--resume") + 2]
+                del cmd[cmd.index("--resume") : cmd.index("--resume") + 2]
             modality = any(SCRIPTS[o][1] == "modality" for o in PRETRAIN if f": {o} (" in st.name)
             first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
             seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
-            policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)  # every seed's, as --load-model needs
-            values = [v for v in ("mean", "mask") if v == "mean" or not (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp")]
+            policies = st.run and all(
+                os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds
+            )  # every seed's, as --load-model needs
+            values = [
+                v
+                for v in ("mean", "mask")
+                if v == "mean" or not (modality or "--baseline" in cmd and cmd[cmd.index("--baseline") + 1] == "mlp")
+            ]
             evals = []  # (step name, command without its run, full command, state, matched run, note) per value; MASK: component-level tokens only
             for value in values:
-                exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-'):]}"
-                base = cmd[:cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2:]
+                exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-') :]}"
+                base = cmd[: cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2 :]
                 full = [*base, "--load-model", str(st.run), "--sensor-value", value, "--no-dynamics-change"]
                 run, note = match_run(runs_dir, exp, full) if st.state == "done" else (None, "")
-                evals.append((st.name.replace("downstream_bc ", f"sensor {value} ", 1), base, *downstream_step(run, full), run, note))
-            if st.state == "done" and not policies and args.rerun_for_policies and any(e[3] != "done" for e in evals):  # the BC step again, a new run
+                evals.append(
+                    (st.name.replace("downstream_bc ", f"sensor {value} ", 1), base, *downstream_step(run, full), run, note)
+                )
+            if (
+                st.state == "done" and not policies and args.rerun_for_policies and any(e[3] != "done" for e in evals)
+            ):  # the BC step again, a new run
                 i = steps.index(st)
-                st = steps[i] = st._replace(state="partial" if st.newer else "todo", run=st.newer, command=st.command + (["--resume", st.newer] if st.newer else []),
-                                            note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none", newer=None)
+                st = steps[i] = st._replace(
+                    state="partial" if st.newer else "todo",
+                    run=st.newer,
+                    command=st.command + (["--resume", st.newer] if st.newer else []),
+                    note=f"run again for its saved policies (--rerun-for-policies): {st.run} has none",
+                    newer=None,
+                )
             for name, base, full, state, run, note in evals:
-                if st.state == "done" and (policies or state == "done"):  # a finished evaluation counts even where the policies it read are gone
+                if st.state == "done" and (
+                    policies or state == "done"
+                ):  # a finished evaluation counts even where the policies it read are gone
                     steps.append(Step(name, full, state, [st.name], "downstream", run, note))
                     continue
-                note = f"needs {st.name!r} done with its saved policies" + ("" if st.state != "done" else f" (policy_seed<k>.pt in {st.run}: not in this checkout; "
-                                                                            "python study.py --rerun-for-policies runs that step again)")
-                steps.append(Step(name, base, "blocked" if st.state == "done" else "todo", [st.name], "downstream", None, note if st.state == "done" else ""))
+                note = f"needs {st.name!r} done with its saved policies" + (
+                    ""
+                    if st.state != "done"
+                    else f" (policy_seed<k>.pt in {st.run}: not in this checkout; "
+                    "python study.py --rerun-for-policies runs that step again)"
+                )
+                steps.append(
+                    Step(
+                        name,
+                        base,
+                        "blocked" if st.state == "done" else "todo",
+                        [st.name],
+                        "downstream",
+                        None,
+                        note if st.state == "done" else "",
+                    )
+                )
     curve_step = lambda st: " budget " in st.name and st.name.split(":")[0].endswith(" epochs")  # noqa: E731 - the curve's own budgets
     done_runs = [st.run for st in steps if st.state == "done" and st.run and not curve_step(st)]
     curve_runs = [st.run for st in steps if st.state == "done" and st.run and curve_step(st)]
-    steps.append(Step("report", [sys.executable, script("report.py"), "--runs", runs_dir, "--out", args.report_dir, "--exp-prefix", "study-",
-                                 *(["--run-dirs", *done_runs] if done_runs else []), *(["--curve-dirs", *curve_runs] if curve_runs else [])],
-                      "always", [step.name for step in steps if step.state != "blocked"], "report"))
+    steps.append(
+        Step(
+            "report",
+            [
+                sys.executable,
+                script("report.py"),
+                "--runs",
+                runs_dir,
+                "--out",
+                args.report_dir,
+                "--exp-prefix",
+                "study-",
+                *(["--run-dirs", *done_runs] if done_runs else []),
+                *(["--curve-dirs", *curve_runs] if curve_runs else []),
+            ],
+            "always",
+            [step.name for step in steps if step.state != "blocked"],
+            "report",
+        )
+    )
     return steps
 
 
@@ -611,8 +1183,10 @@ def missing_output(args: Args, name: str):
     step = next((s for s in plan(args) if s.name == name), None)
     if step is None or step.state in ("done", "always"):
         return None
-    return (f"step {name!r} succeeded but its output is not where the study looks ({with_folders(args).runs_dir}/); it is not run again: "
-            f"check that its command writes there: {' '.join(step.command[1:])}")
+    return (
+        f"step {name!r} succeeded but its output is not where the study looks ({with_folders(args).runs_dir}/); it is not run again: "
+        f"check that its command writes there: {' '.join(step.command[1:])}"
+    )
 
 
 def job_command(step: Step, gpus: int) -> list:
@@ -675,7 +1249,20 @@ if __name__ == "__main__":
         raise SystemExit(f"error: unknown --cluster {args.cluster!r}; valid: auto, slurm, local")
     if unknown := [o for o in args.objectives.split(",") if o not in PRETRAIN and args.objectives != "all"]:
         raise SystemExit(f"error: unknown objective {unknown[0]!r}; valid: {', '.join(PRETRAIN)} or all")
-    valid = ("pretrain", "pretrain-budget", "zeroshot", "mlp-tuning", "sensor-protocol", "bc", "td3bc", "bc-budget", "recipe", "budget", "single-domain", "controls")
+    valid = (
+        "pretrain",
+        "pretrain-budget",
+        "zeroshot",
+        "mlp-tuning",
+        "sensor-protocol",
+        "bc",
+        "td3bc",
+        "bc-budget",
+        "recipe",
+        "budget",
+        "single-domain",
+        "controls",
+    )
     if unknown := [t for t in args.tasks.split(",") if t not in valid]:
         raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")
     if bad := [kv for kv in args.slurm_extra if "=" not in kv]:
@@ -685,10 +1272,19 @@ if __name__ == "__main__":
     print(f"{len(steps)} steps, {done} done already")
     for i, step in enumerate(steps, 1):
         name, state, needs = step.name, step.state, step.needs
-        cmd = job_command(step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0)  # what the step's job really runs
-        print(f"[{i:>2}/{len(steps)}] {state:<7} {name}{seeds_done(step.command)}" + (f"\n          {step.note}" if step.note else "")
-              + (f"\n          {shown(cmd)}" if args.dry_run and state != "done" else "")
-              + (f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}" if args.dry_run and needs and state != "done" else ""))
+        cmd = job_command(
+            step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0
+        )  # what the step's job really runs
+        print(
+            f"[{i:>2}/{len(steps)}] {state:<7} {name}{seeds_done(step.command)}"
+            + (f"\n          {step.note}" if step.note else "")
+            + (f"\n          {shown(cmd)}" if args.dry_run and state != "done" else "")
+            + (
+                f"\n          needs: {', '.join(needs) if len(needs) <= 3 else f'the {len(needs)} steps above'}"
+                if args.dry_run and needs and state != "done"
+                else ""
+            )
+        )
     if args.dry_run:
         sys.exit(0)
     # glibc: keep freed memory for the next training step instead of handing it back and faulting it in again (the page

@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 
@@ -41,7 +40,12 @@ class StepJob:
         cmd = job_command(step, getattr(self.args, step.stage).gpus if self.gpus is None else len(self.gpus))
         import submitit
 
-        record = {"name": self.name, "command": " ".join(cmd[1:]), "start": time.time(), "job_id": submitit.JobEnvironment().job_id}
+        record = {
+            "name": self.name,
+            "command": " ".join(cmd[1:]),
+            "start": time.time(),
+            "job_id": submitit.JobEnvironment().job_id,
+        }
         print(f"[{self.name}]\n$ {record['command']}", flush=True)
         env = os.environ if self.gpus is None else dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, self.gpus)))
         # Ctrl-C must reach the command even where this job inherited it ignored (a study started with `nohup ... &`)
@@ -73,8 +77,16 @@ def job_alive(executor, job_id: str) -> bool:
     if executor.cluster == "slurm":
         import submitit
 
-        return submitit.SlurmJob(folder=executor.folder, job_id=job_id).state in ("PENDING", "RUNNING", "REQUEUED", "CONFIGURING", "COMPLETING",
-                                                                                  "SUSPENDED", "RESIZING", "UNKNOWN")
+        return submitit.SlurmJob(folder=executor.folder, job_id=job_id).state in (
+            "PENDING",
+            "RUNNING",
+            "REQUEUED",
+            "CONFIGURING",
+            "COMPLETING",
+            "SUSPENDED",
+            "RESIZING",
+            "UNKNOWN",
+        )
     try:
         os.kill(int(job_id), 0)  # local jobs: the controller process
         return True
@@ -97,16 +109,22 @@ def launch_submitit(args, plan, job_command, missing_output):
     import submitit
 
     os.makedirs(os.path.join(args.log_dir, "claims"), exist_ok=True)
-    here = os.path.dirname(os.path.abspath(__file__))  # the jobs unpickle study_submitit.StepJob and study.Args: they must find these modules
+    here = os.path.dirname(
+        os.path.abspath(__file__)
+    )  # the jobs unpickle study_submitit.StepJob and study.Args: they must find these modules
     os.environ["PYTHONPATH"] = os.pathsep.join([here] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
-    executor = submitit.AutoExecutor(folder=os.path.join(args.log_dir, "%j"), cluster=None if args.cluster == "auto" else args.cluster)
+    executor = submitit.AutoExecutor(
+        folder=os.path.join(args.log_dir, "%j"), cluster=None if args.cluster == "auto" else args.cluster
+    )
     extra = dict(kv.split("=", 1) for kv in args.slurm_extra)
     gpus = local_gpus() if executor.cluster != "slurm" else []  # local jobs get GPUs of their own, never one another's
     limit = args.max_jobs or (2 if executor.cluster != "slurm" and not gpus else 0)
     busy = {}  # local job -> its GPUs
     names = [step.name for step in plan(args)]
     running, failed, skipped, elsewhere, submitted = {}, {}, set(), {}, 0
-    print(f"submitit ({executor.cluster}): {len(names)} steps, at most {limit or 'any number of'} jobs at a time; logs in {args.log_dir}/")
+    print(
+        f"submitit ({executor.cluster}): {len(names)} steps, at most {limit or 'any number of'} jobs at a time; logs in {args.log_dir}/"
+    )
     while True:
         steps = {step.name: step for step in plan(args)}
         for name, job in list(running.items()):
@@ -118,13 +136,26 @@ def launch_submitit(args, plan, job_command, missing_output):
                     print(f"done    {name}  (job {job.job_id})", flush=True)
                 except Exception as e:  # noqa: BLE001 - submitit raises the job's error, whatever it was
                     failed[name] = job
-                    print(f"FAILED  {name}  (job {job.job_id})\n        log: {job.paths.stdout} and {job.paths.stderr}\n"
-                          f"        command: {' '.join(steps[name].command[1:])}\n        {str(e).strip().splitlines()[-1] if str(e).strip() else ''}", flush=True)
-        outputs = [p for pattern in ("*/zeroshot.json", "*/scores.json", "*/metrics.jsonl") for p in glob.glob(os.path.join(args.runs_dir, pattern))]
+                    print(
+                        f"FAILED  {name}  (job {job.job_id})\n        log: {job.paths.stdout} and {job.paths.stderr}\n"
+                        f"        command: {' '.join(steps[name].command[1:])}\n        {str(e).strip().splitlines()[-1] if str(e).strip() else ''}",
+                        flush=True,
+                    )
+        outputs = [
+            p
+            for pattern in ("*/zeroshot.json", "*/scores.json", "*/metrics.jsonl")
+            for p in glob.glob(os.path.join(args.runs_dir, pattern))
+        ]
         report = os.path.join(args.report_dir, "tables.md")
         fresh_report = os.path.exists(report) and all(os.path.getmtime(report) >= os.path.getmtime(p) for p in outputs)
-        elsewhere = {n: j for n, j in elsewhere.items() if job_alive(executor, j)}  # claimed by another submission, still running
-        done = {n for n, step in steps.items() if (step.state == "done" or (n == "report" and fresh_report)) and n not in running and n not in elsewhere}
+        elsewhere = {
+            n: j for n, j in elsewhere.items() if job_alive(executor, j)
+        }  # claimed by another submission, still running
+        done = {
+            n
+            for n, step in steps.items()
+            if (step.state == "done" or (n == "report" and fresh_report)) and n not in running and n not in elsewhere
+        }
         waiting = False
         with open(os.path.join(args.log_dir, "claims", ".lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # one submission at a time decides what to claim
@@ -157,8 +188,15 @@ def launch_submitit(args, plan, job_command, missing_output):
                         continue  # waits for GPUs
                     busy[name] = free[: min(res.gpus, len(gpus))]
                     gpu_args = {"gpus_per_node": 0}  # the job hands its GPUs to the step itself (CUDA_VISIBLE_DEVICES)
-                executor.update_parameters(name=f"pasta-{slug(name)}"[:64], timeout_min=int(res.hours * 60), cpus_per_task=res.cpus, mem_gb=res.mem_gb,
-                                           slurm_partition=args.slurm_partition, slurm_additional_parameters=extra, **gpu_args)
+                executor.update_parameters(
+                    name=f"pasta-{slug(name)}"[:64],
+                    timeout_min=int(res.hours * 60),
+                    cpus_per_task=res.cpus,
+                    mem_gb=res.mem_gb,
+                    slurm_partition=args.slurm_partition,
+                    slurm_additional_parameters=extra,
+                    **gpu_args,
+                )
                 job = executor.submit(StepJob(args, name, os.getcwd(), (plan, job_command, missing_output), busy.get(name)))
                 with open(claim, "w") as f:
                     json.dump({"job_id": job.job_id, "cluster": executor.cluster, "submitted": time.time()}, f)
@@ -169,6 +207,8 @@ def launch_submitit(args, plan, job_command, missing_output):
             break
         time.sleep(args.poll_seconds)
     left = [n for n in names if n not in done]
-    print(f"submitted {submitted} jobs; {len(failed)} failed, {len(skipped)} not started because a step they need failed"
-          + (f"; not done: {', '.join(left)}" if left else "; every step is done"))
+    print(
+        f"submitted {submitted} jobs; {len(failed)} failed, {len(skipped)} not started because a step they need failed"
+        + (f"; not done: {', '.join(left)}" if left else "; every step is done")
+    )
     return 1 if failed else 0

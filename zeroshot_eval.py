@@ -128,14 +128,20 @@ def bootstrap(values, reps, rng):
     """Mean and 95% percentile bootstrap interval of per-sample values."""
     values = np.asarray(values, np.float64)
     means = values[rng.integers(0, len(values), (reps, len(values)))].mean(1)
-    return {"mean": float(values.mean()), "ci_low": float(np.percentile(means, 2.5)), "ci_high": float(np.percentile(means, 97.5))}
+    return {
+        "mean": float(values.mean()),
+        "ci_low": float(np.percentile(means, 2.5)),
+        "ci_high": float(np.percentile(means, 97.5)),
+    }
 
 
 def errors(pred, true, tokenizer, reps, rng):
     """MSE in original units, MSE in mu-law space and bin accuracy, each as mean and bootstrap CI."""
-    return {"mse": bootstrap(((pred - true) ** 2).mean(1), reps, rng),
-            "mse_mu_law": bootstrap(((tokenizer.mu_law(pred) - tokenizer.mu_law(true)) ** 2).mean(1), reps, rng),
-            "accuracy": bootstrap((tokenizer.encode(pred) == tokenizer.encode(true)).mean(1), reps, rng)}
+    return {
+        "mse": bootstrap(((pred - true) ** 2).mean(1), reps, rng),
+        "mse_mu_law": bootstrap(((tokenizer.mu_law(pred) - tokenizer.mu_law(true)) ** 2).mean(1), reps, rng),
+        "accuracy": bootstrap((tokenizer.encode(pred) == tokenizer.encode(true)).mean(1), reps, rng),
+    }
 
 
 if __name__ == "__main__":
@@ -151,7 +157,9 @@ if __name__ == "__main__":
         raise SystemExit(f"error: {e}")
     absent = [d for d in domains if d not in ckpt["domains"]]
     if absent:
-        raise SystemExit(f"error: domain(s) {absent} are not in the checkpoint, which was trained on {', '.join(ckpt['domains'])}")
+        raise SystemExit(
+            f"error: domain(s) {absent} are not in the checkpoint, which was trained on {', '.join(ckpt['domains'])}"
+        )
     modality = ckpt["tokenization"] == "modality"
     causal = ckpt["attention"] == "causal"  # as it was pre-trained
     context_steps = ckpt["args"].get("context_steps", 0)
@@ -179,23 +187,36 @@ if __name__ == "__main__":
         # samples t with t - 1 and t + 1 in the same held-out episode
         candidates = np.flatnonzero(val & (np.arange(len(obs)) > episode_start) & (np.arange(len(obs)) < last[episode]))
         if len(candidates) == 0:
-            raise SystemExit(f"error: {domain}: too few held-out episodes ({len(ckpt['val_episodes'][domain])}, no step with a past and a future)")
+            raise SystemExit(
+                f"error: {domain}: too few held-out episodes ({len(ckpt['val_episodes'][domain])}, no step with a past and a future)"
+            )
         t = np.sort(rng.choice(candidates, min(args.num_samples, len(candidates)), replace=False))
         train_obs, train_act = obs[~val], act[~val]
         for task in TASKS:
             true = obs[t + 1] if task == "FP" else act[t]
-            references = {"dataset_mean": np.broadcast_to((train_obs if task == "FP" else train_act).mean(0), true.shape),
-                          "copy_previous": obs[t] if task == "FP" else act[t - 1]}
+            references = {
+                "dataset_mean": np.broadcast_to((train_obs if task == "FP" else train_act).mean(0), true.shape),
+                "copy_previous": obs[t] if task == "FP" else act[t - 1],
+            }
             ref_errors = {name: errors(pred, true, tokenizer, args.bootstrap_reps, rng) for name, pred in references.items()}
             for form in FORMS:
                 preds = []
                 for i in tqdm(range(0, len(t), args.batch_size), desc=f"{domain} {task} {form}", leave=False):
                     ends = torch.from_numpy(t[i : i + args.batch_size] + 1)  # windows end on s_{t+1}
                     if modality:
-                        w = common.cut_step_windows(tokens, episode_start, ends, domain, tokenizer, context_steps or common.matching_steps(domain, ckpt["model_config"]["context_len"]))
+                        w = common.cut_step_windows(
+                            tokens,
+                            episode_start,
+                            ends,
+                            domain,
+                            tokenizer,
+                            context_steps or common.matching_steps(domain, ckpt["model_config"]["context_len"]),
+                        )
                         preds.append(predict_modality_level(model, w, spec, task))
                     else:
-                        w = common.cut_windows(tokens, episode_start, ends, domain, tokenizer, ckpt["model_config"]["context_len"])
+                        w = common.cut_windows(
+                            tokens, episode_start, ends, domain, tokenizer, ckpt["model_config"]["context_len"]
+                        )
                         preds.append(predict_component_level(model, w, spec, task, form, causal, tokenizer))
                 pred = tokenizer.decode(torch.cat(preds).numpy())
                 res = {"model": errors(pred, true, tokenizer, args.bootstrap_reps, rng), **ref_errors, "num_samples": len(t)}
@@ -203,20 +224,46 @@ if __name__ == "__main__":
                 rows_out.append((domain, task, form, res))
 
     print(f"\nzero-shot errors of {ckpt['objective']} ({ckpt['tokenization']} level), {args.checkpoint}")
-    print(f"{'domain':<12}{'task':<5}{'form':<10}{'MSE [95% CI]':<28}{'mu-law MSE':<12}{'accuracy':<10}{'mean ref':<10}{'copy ref':<10}")
+    print(
+        f"{'domain':<12}{'task':<5}{'form':<10}{'MSE [95% CI]':<28}{'mu-law MSE':<12}{'accuracy':<10}{'mean ref':<10}{'copy ref':<10}"
+    )
     for domain, task, form, r in rows_out:
         m = r["model"]
-        print(f"{domain:<12}{task:<5}{form:<10}{m['mse']['mean']:<8.4f}[{m['mse']['ci_low']:.4f}, {m['mse']['ci_high']:.4f}]{'':<3}"
-              f"{m['mse_mu_law']['mean']:<12.5f}{m['accuracy']['mean']:<10.3f}{r['dataset_mean']['mse']['mean']:<10.4f}{r['copy_previous']['mse']['mean']:<10.4f}")
+        print(
+            f"{domain:<12}{task:<5}{form:<10}{m['mse']['mean']:<8.4f}[{m['mse']['ci_low']:.4f}, {m['mse']['ci_high']:.4f}]{'':<3}"
+            f"{m['mse_mu_law']['mean']:<12.5f}{m['accuracy']['mean']:<10.3f}{r['dataset_mean']['mse']['mean']:<10.4f}{r['copy_previous']['mse']['mean']:<10.4f}"
+        )
     os.makedirs(run_dir, exist_ok=True)
-    out = {"args": asdict(args), "checkpoint": os.path.abspath(args.checkpoint), "step": ckpt["step"], "objective": ckpt["objective"],
-           "tokenization": ckpt["tokenization"], "attention": ckpt["attention"], "pretrain_domains": list(ckpt["domains"]), "results": results, "command": " ".join(sys.argv)}
+    out = {
+        "args": asdict(args),
+        "checkpoint": os.path.abspath(args.checkpoint),
+        "step": ckpt["step"],
+        "objective": ckpt["objective"],
+        "tokenization": ckpt["tokenization"],
+        "attention": ckpt["attention"],
+        "pretrain_domains": list(ckpt["domains"]),
+        "results": results,
+        "command": " ".join(sys.argv),
+    }
     with open(os.path.join(run_dir, "zeroshot.json.tmp"), "w") as f:
         json.dump(out, f, indent=2)
     os.replace(os.path.join(run_dir, "zeroshot.json.tmp"), os.path.join(run_dir, "zeroshot.json"))
     import wandb
 
-    wandb.init(project=args.wandb_project, entity=args.wandb_entity, mode=args.wandb_mode, name=run_name, config=out["args"], dir=run_dir)
-    wandb.summary.update({f"{k}/{ref}/mse": v[ref]["mse"]["mean"] for k, v in results.items() for ref in ("model", "dataset_mean", "copy_previous")})
+    wandb.init(
+        project=args.wandb_project,
+        entity=args.wandb_entity,
+        mode=args.wandb_mode,
+        name=run_name,
+        config=out["args"],
+        dir=run_dir,
+    )
+    wandb.summary.update(
+        {
+            f"{k}/{ref}/mse": v[ref]["mse"]["mean"]
+            for k, v in results.items()
+            for ref in ("model", "dataset_mean", "copy_previous")
+        }
+    )
     wandb.finish()
     print(f"-> {os.path.join(run_dir, 'zeroshot.json')}")

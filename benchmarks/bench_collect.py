@@ -15,7 +15,6 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 
 p = argparse.ArgumentParser()
 p.add_argument("--domain", default="hopper")
@@ -31,10 +30,37 @@ root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, root)
 out = tempfile.mkdtemp()
 steps = 2 * cli.chunk_steps * cli.num_envs
-sys.argv = ["collect_sac.py", "--domains", cli.domain, "--num-agents", str(cli.num_agents), "--num-envs", str(cli.num_envs),
-            "--total-timesteps", str(steps), "--learning-starts", "0", "--chunk-steps", str(cli.chunk_steps), "--num-eval-envs", "2",
-            "--episode-length", "1000", "--output-dir", out, "--wandb-mode", "disabled", "--updates-per-step", str(cli.updates_per_step),
-            "--backend", cli.backend, "--buffer-size", str(steps), "--eval-interval", str(10 * steps)]
+sys.argv = [
+    "collect_sac.py",
+    "--domains",
+    cli.domain,
+    "--num-agents",
+    str(cli.num_agents),
+    "--num-envs",
+    str(cli.num_envs),
+    "--total-timesteps",
+    str(steps),
+    "--learning-starts",
+    "0",
+    "--chunk-steps",
+    str(cli.chunk_steps),
+    "--num-eval-envs",
+    "2",
+    "--episode-length",
+    "1000",
+    "--output-dir",
+    out,
+    "--wandb-mode",
+    "disabled",
+    "--updates-per-step",
+    str(cli.updates_per_step),
+    "--backend",
+    cli.backend,
+    "--buffer-size",
+    str(steps),
+    "--eval-interval",
+    str(10 * steps),
+]
 os.chdir(out)
 g = runpy.run_path(os.path.join(root, "collect_sac.py"), run_name="__main__")
 A, E, L, U, n = g["A"], g["E"], g["L"], g["updates"], cli.chunk_steps
@@ -68,6 +94,7 @@ buffer = held["buffer"]
 def bare_updates(learner, key):
     def one(lr, k):
         return jax.vmap(g["sac_update"], in_axes=(0, 0, None, 0))(lr, buffer, filled, jax.random.split(k, A))
+
     return jax.lax.scan(one, learner, jax.random.split(key, n * U))[0]
 
 
@@ -75,12 +102,15 @@ def bare_updates(learner, key):
 def bare_env(state, key):
     def one(s, k):
         return g["env"].step(s, jax.random.uniform(k, (A * E, L), minval=-1, maxval=1)), None
+
     return jax.lax.scan(one, state, jax.random.split(key, n))[0]
 
 
 upd = timed(bare_updates, learner, key)
 envt = timed(bare_env, env_state, key)
-print(f"device: {jax.devices()[0].device_kind}, backend {g['backend']}, {cli.domain}, {A} agents x {E} envs, {U} updates per iteration, batch {g['args'].batch_size}")
+print(
+    f"device: {jax.devices()[0].device_kind}, backend {g['backend']}, {cli.domain}, {A} agents x {E} envs, {U} updates per iteration, batch {g['args'].batch_size}"
+)
 print(f"bare SAC updates/s (all agents): {n * U * A / upd:.0f}")
 print(f"bare env steps/s (all agents):   {n * A * E / envt:.0f}")
 print(f"loop: {n * U * A / loop:.0f} updates/s and {n * A * E / loop:.0f} env steps/s, interleaved")

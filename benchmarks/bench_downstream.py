@@ -64,7 +64,9 @@ def time_loop():
 def time_env():
     state = reset(jax.random.split(jax.random.PRNGKey(0), E))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (cli.steps, E, spec.act_dim), minval=-1.0, maxval=1.0)
-    state = jax.block_until_ready(step(step(state, actions[0]), actions[0]))  # the 2nd call compiles again (reset's state types)
+    state = jax.block_until_ready(
+        step(step(state, actions[0]), actions[0])
+    )  # the 2nd call compiles again (reset's state types)
     t = time.perf_counter()
     for i in range(cli.steps):  # blocking on every step, as the rollout does when it reads the observation
         state = jax.block_until_ready(step(state, actions[i]))
@@ -86,6 +88,12 @@ rounds = [(time_loop(), time_env(), time_policy()) for _ in range(cli.rounds)]  
 for i, (lp, env, pol) in enumerate(rounds):
     print(f"round {i}: loop {lp * 1e3:.1f} ms, bare Brax step {env * 1e3:.1f} ms, bare policy forward {pol * 1e3:.1f} ms")
 loop, bare_env, bare_policy = (min(r[i] for r in rounds) for i in range(3))
-print(f"device: cpu, {cli.domain}, {E} envs ({len(settings)} settings x {N}), policy on a {cli.n_layer}x{cli.n_embd} transformer")
-print(f"bare Brax step {bare_env * 1e3:.1f} ms + bare policy forward {bare_policy * 1e3:.1f} ms = {(bare_env + bare_policy) * 1e3:.1f} ms per step")
-print(f"rollout loop {loop * 1e3:.1f} ms per step ({E / loop:.0f} env steps/s): overhead {loop / (bare_env + bare_policy) - 1:+.1%}")
+print(
+    f"device: cpu, {cli.domain}, {E} envs ({len(settings)} settings x {N}), policy on a {cli.n_layer}x{cli.n_embd} transformer"
+)
+print(
+    f"bare Brax step {bare_env * 1e3:.1f} ms + bare policy forward {bare_policy * 1e3:.1f} ms = {(bare_env + bare_policy) * 1e3:.1f} ms per step"
+)
+print(
+    f"rollout loop {loop * 1e3:.1f} ms per step ({E / loop:.0f} env steps/s): overhead {loop / (bare_env + bare_policy) - 1:+.1%}"
+)

@@ -23,7 +23,9 @@ import downstream_bc as D  # noqa: E402
 
 p = argparse.ArgumentParser()
 p.add_argument("--domain", default="hopper")
-p.add_argument("--backend", default="mjx", help="mjx (hopper's and walker2d's demo data) or positional (halfcheetah's and ant's)")
+p.add_argument(
+    "--backend", default="mjx", help="mjx (hopper's and walker2d's demo data) or positional (halfcheetah's and ant's)"
+)
 p.add_argument("--num-eval-envs", type=int, default=16, help="per setting; 16 settings (the study's 16 x 16 = 256 envs)")
 p.add_argument("--chunk", type=int, default=64, help="envs per chunk of the chunked step")
 p.add_argument("--steps", type=int, default=28, help="timed steps, after two untimed ones")
@@ -50,7 +52,12 @@ for name, (reset, step) in (("bare", bare), ("chunked", chunked)):
         state = step(state, a)
     jax.block_until_ready(state.obs)
     ms[name], final[name] = (time.perf_counter() - t) / cli.steps * 1000, state
-    print(f"{cli.domain} {cli.backend} {E} envs, {name}{f' ({cli.chunk} per chunk)' if name == 'chunked' else ''}: {ms[name]:.0f} ms per step", flush=True)
+    print(
+        f"{cli.domain} {cli.backend} {E} envs, {name}{f' ({cli.chunk} per chunk)' if name == 'chunked' else ''}: {ms[name]:.0f} ms per step",
+        flush=True,
+    )
 diff = float(jnp.abs(final["bare"].obs - final["chunked"].obs).max())
-print(f"chunked / bare time: {ms['chunked'] / ms['bare']:.2f}; after {cli.steps + 2} steps max |obs difference| {diff:.2e}, "
-      f"dones equal: {bool((final['bare'].done == final['chunked'].done).all())}")
+print(
+    f"chunked / bare time: {ms['chunked'] / ms['bare']:.2f}; after {cli.steps + 2} steps max |obs difference| {diff:.2e}, "
+    f"dones equal: {bool((final['bare'].done == final['chunked'].done).all())}"
+)

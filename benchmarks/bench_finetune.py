@@ -61,7 +61,9 @@ class Before(D.Policy):  # the previous representation: every position through t
 def make(kind, mode):
     enc = type(encoder)(encoder.cfg)
     enc.load_state_dict(encoder.state_dict())
-    policy = (Before if kind == "before" else D.Policy)(enc, D.Args(checkpoint="x"), spec, obs.mean(0), obs.std(0) + 1e-3, causal=False)
+    policy = (Before if kind == "before" else D.Policy)(
+        enc, D.Args(checkpoint="x"), spec, obs.mean(0), obs.std(0) + 1e-3, causal=False
+    )
     for q in enc.parameters():
         q.requires_grad_(mode == "full")
     for q in enc.blocks[-1].parameters():
@@ -102,8 +104,10 @@ for path, (policy, opt) in built.items():  # warm-up: compile, allocator
     if path[1] == "compile":
         print(f"compile + first {cli.steps} steps: {time.perf_counter() - t0:.1f} s")
 best = {path: min(run(*built[path], path[1] == "cached") for _ in range(cli.rounds)) for path in paths}
-print(f"{domain}, {encoder.cfg.n_layer} x {encoder.cfg.n_embd}, batch {cli.batch_size}, {torch.get_num_threads()} thread(s); "
-      f"caching the frozen blocks' output of {len(obs)} steps: {cache_s:.0f} s ({trunk.numel() * 4 / 2**30:.2f} GB)")
+print(
+    f"{domain}, {encoder.cfg.n_layer} x {encoder.cfg.n_embd}, batch {cli.batch_size}, {torch.get_num_threads()} thread(s); "
+    f"caching the frozen blocks' output of {len(obs)} steps: {cache_s:.0f} s ({trunk.numel() * 4 / 2**30:.2f} GB)"
+)
 print("| mode | path | ms per step | against before |\n| --- | --- | --- | --- |")
 for mode, kind in paths:
     print(f"| {mode} | {kind} | {1000 * best[(mode, kind)]:.0f} | {best[(mode, 'before')] / best[(mode, kind)]:.2f}x |")

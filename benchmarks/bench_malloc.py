@@ -68,12 +68,16 @@ def child(setting, parts, kind, fd):
         step(*parts, kind)
         times.append(time.perf_counter() - t)
     r1 = resource.getrusage(resource.RUSAGE_SELF)
-    os.write(fd, json.dumps([times, (r1.ru_minflt - r0.ru_minflt) / cli.steps, (r1.ru_stime - r0.ru_stime) / cli.steps]).encode())
+    os.write(
+        fd, json.dumps([times, (r1.ru_minflt - r0.ru_minflt) / cli.steps, (r1.ru_stime - r0.ru_stime) / cli.steps]).encode()
+    )
     os._exit(0)
 
 
 print(f"torch {torch.__version__}, {cli.threads} thread(s), {cli.rounds} rounds x {cli.steps} steps per setting")
-print("| step | freed memory | ms per step (median) | minor faults per step | system ms per step |\n| --- | --- | --- | --- | --- |")
+print(
+    "| step | freed memory | ms per step (median) | minor faults per step | system ms per step |\n| --- | --- | --- | --- | --- |"
+)
 for kind in cli.kinds.split(","):
     torch.manual_seed(0)
     model = common.Transformer(cfg)

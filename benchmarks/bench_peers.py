@@ -41,8 +41,12 @@ p.add_argument("--batch-size", type=int, default=64)
 p.add_argument("--context-len", type=int, default=128)
 p.add_argument("--act-dim", type=int, default=3)
 p.add_argument("--peers", default="ours,torch,hf-bert", help="which implementations to time")
-p.add_argument("--before", default=None, help="also time the common.py at this path as 'before' (e.g. `git show 0b9d96e:common.py > /tmp/before.py`), "
-               "with F.cross_entropy as its scripts had it")
+p.add_argument(
+    "--before",
+    default=None,
+    help="also time the common.py at this path as 'before' (e.g. `git show 0b9d96e:common.py > /tmp/before.py`), "
+    "with F.cross_entropy as its scripts had it",
+)
 cli = p.parse_args()
 if cli.before:
     import importlib.util
@@ -59,7 +63,7 @@ tokens = torch.randint(BINS, (B, T), generator=g)
 tokens[:, 0] = BINS + 1 + 1  # the environment token
 components = torch.randint(1, common.MAX_STEP_LEN + 1, (B, T), generator=g)
 valid = torch.ones(B, T, dtype=torch.bool)
-valid[:: 8, T - T // 4 :] = False  # one window in eight ends in padding
+valid[::8, T - T // 4 :] = False  # one window in eight ends in padding
 tokens[~valid], components[~valid] = BINS + 5, 0
 targets = torch.randint(BINS, (B, T), generator=g)
 query = valid.sum(1) - 1  # the last real token of each window: T(s)'s position
@@ -73,7 +77,9 @@ class TorchPeer(nn.Module):
         super().__init__()
         self.tok_emb, self.comp_emb = nn.Embedding(cfg.vocab_size, D), nn.Embedding(cfg.num_components, D)
         self.pos_emb = nn.Embedding(T, D)
-        layer = nn.TransformerEncoderLayer(D, H, cfg.mlp_ratio * D, dropout=0.0, activation="gelu", batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            D, H, cfg.mlp_ratio * D, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
+        )
         self.encoder = nn.TransformerEncoder(layer, L, enable_nested_tensor=False)
         self.ln_f, self.head = nn.LayerNorm(D), nn.Linear(D, BINS)
 
@@ -89,8 +95,18 @@ class HFPeer(nn.Module):
         super().__init__()
         from transformers import BertConfig, BertForMaskedLM
 
-        bert_cfg = BertConfig(vocab_size=cfg.vocab_size, hidden_size=D, num_hidden_layers=L, num_attention_heads=H, intermediate_size=cfg.mlp_ratio * D,
-                              hidden_act="gelu", hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0, max_position_embeddings=T, type_vocab_size=1)
+        bert_cfg = BertConfig(
+            vocab_size=cfg.vocab_size,
+            hidden_size=D,
+            num_hidden_layers=L,
+            num_attention_heads=H,
+            intermediate_size=cfg.mlp_ratio * D,
+            hidden_act="gelu",
+            hidden_dropout_prob=0.0,
+            attention_probs_dropout_prob=0.0,
+            max_position_embeddings=T,
+            type_vocab_size=1,
+        )
         self.bert = BertForMaskedLM._from_config(bert_cfg, attn_implementation="sdpa")
         self.comp_emb = nn.Embedding(cfg.num_components, D)
 
@@ -104,8 +120,12 @@ class HFPeer(nn.Module):
 
 def make(name):
     torch.manual_seed(0)
-    model = {"ours": lambda: common.Transformer(cfg), "before": lambda: before.Transformer(before.TransformerConfig(**vars(cfg))), "torch": TorchPeer,
-             "hf-bert": HFPeer}[name]()
+    model = {
+        "ours": lambda: common.Transformer(cfg),
+        "before": lambda: before.Transformer(before.TransformerConfig(**vars(cfg))),
+        "torch": TorchPeer,
+        "hf-bert": HFPeer,
+    }[name]()
     head = nn.Sequential(nn.Linear(D, 512), nn.GELU(), nn.Linear(512, cli.act_dim))
     return model, head, torch.optim.AdamW([*model.parameters(), *head.parameters()], lr=3e-4)
 
@@ -121,7 +141,9 @@ def step(name, model, head, opt, kind):
     if kind == "pretrain":
         h = hidden_states(name, model, False)[valid]
         logits = model.logits(h) if name != "torch" else model.head(h)
-        loss = (common.bin_cross_entropy if name == "ours" else F.cross_entropy)(logits.float(), targets[valid])  # ours: as the scripts score bins
+        loss = (common.bin_cross_entropy if name == "ours" else F.cross_entropy)(
+            logits.float(), targets[valid]
+        )  # ours: as the scripts score bins
     else:
         loss = F.mse_loss(torch.tanh(head(hidden_states(name, model, True))), actions)
     opt.zero_grad(set_to_none=True)
@@ -146,7 +168,9 @@ def matmul_rate():
     return 5 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
 
 
-print(f"torch {torch.__version__}, shape {L} layers x {D}, {H} heads, MLP {cfg.mlp_ratio * D}, batch {B} x {T}, {cli.rounds} rounds")
+print(
+    f"torch {torch.__version__}, shape {L} layers x {D}, {H} heads, MLP {cfg.mlp_ratio * D}, batch {B} x {T}, {cli.rounds} rounds"
+)
 rows = []
 for threads in [int(t) for t in cli.threads.split(",")]:
     torch.set_num_threads(threads)
@@ -165,9 +189,14 @@ for threads in [int(t) for t in cli.threads.split(",")]:
         for name in impls:
             gflops = model_flops(kind) / med[name] / 1e9
             rows.append((threads, kind, name, med[name] * 1000, gflops, med[name] / med.get("ours", math.nan), limit))
-            print(f"threads {threads}  {kind:<8}  {name:<8}  {med[name] * 1000:7.0f} ms/step  {gflops:5.1f} model GFLOP/s  "
-                  f"time / ours {rows[-1][5]:.2f}  (matmul limit {limit:.0f} GFLOP/s)", flush=True)
+            print(
+                f"threads {threads}  {kind:<8}  {name:<8}  {med[name] * 1000:7.0f} ms/step  {gflops:5.1f} model GFLOP/s  "
+                f"time / ours {rows[-1][5]:.2f}  (matmul limit {limit:.0f} GFLOP/s)",
+                flush=True,
+            )
 
-print("\n| threads | step | implementation | ms per step | model GFLOP/s | time against ours |\n| --- | --- | --- | --- | --- | --- |")
+print(
+    "\n| threads | step | implementation | ms per step | model GFLOP/s | time against ours |\n| --- | --- | --- | --- | --- | --- |"
+)
 for threads, kind, name, ms, gflops, ratio, _ in rows:
     print(f"| {threads} | {kind} | {name} | {ms:.0f} | {gflops:.1f} | {ratio:.2f} |")

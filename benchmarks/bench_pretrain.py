@@ -15,7 +15,6 @@ import sys
 import time
 
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import common  # noqa: E402
@@ -37,7 +36,9 @@ device = "cuda" if torch.cuda.is_available() else "cpu"
 def make(module, data):
     torch.manual_seed(0)
     cfg = common.TransformerConfig(n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd, context_len=args.context_len)
-    model = (common.ModalityTransformer(cfg, list(data)) if module.TOKENIZATION == "modality" else common.Transformer(cfg)).to(device)
+    model = (common.ModalityTransformer(cfg, list(data)) if module.TOKENIZATION == "modality" else common.Transformer(cfg)).to(
+        device
+    )
     return model, torch.optim.AdamW(model.parameters(), lr=args.learning_rate, fused=device == "cuda")
 
 
@@ -94,10 +95,15 @@ for name in cli.scripts.split(","):
     def bare_step():
         with torch.autocast("cuda", torch.bfloat16, enabled=device == "cuda"):
             if module.TOKENIZATION == "modality":  # every component of every real token predicted
-                hidden, ((logits, targets, _, _),) = model(fixed, predict=[fixed["valid"] & (fixed["kinds"] >= common.KIND_STATE)])
+                hidden, ((logits, targets, _, _),) = model(
+                    fixed, predict=[fixed["valid"] & (fixed["kinds"] >= common.KIND_STATE)]
+                )
             else:  # every real position predicted
                 hidden = model(fixed["tokens"], fixed["components"], fixed["valid"])
-                logits, targets = model.logits(hidden[fixed["valid"]]), fixed["tokens"][fixed["valid"]].clamp(max=tokenizer.num_bins - 1)
+                logits, targets = (
+                    model.logits(hidden[fixed["valid"]]),
+                    fixed["tokens"][fixed["valid"]].clamp(max=tokenizer.num_bins - 1),
+                )
             loss = common.bin_cross_entropy(logits.float(), targets)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -107,5 +113,11 @@ for name in cli.scripts.split(","):
 
     bare, bare_steps = run(bare_step, cli.steps)
     real, real_steps = run(real_step, cli.steps)
-    mfu = f", MFU real {real_steps * flops / cli.peak_tflops / 1e12:.1%} bare {bare_steps * flops / cli.peak_tflops / 1e12:.1%}" if device == "cuda" else ""
-    print(f"{name}: {args.n_layer}x{args.n_embd}, batch {args.batch_size}: real {real:,.0f} tok/s, bare {bare:,.0f} tok/s, ratio {real / bare:.2f}{mfu}")
+    mfu = (
+        f", MFU real {real_steps * flops / cli.peak_tflops / 1e12:.1%} bare {bare_steps * flops / cli.peak_tflops / 1e12:.1%}"
+        if device == "cuda"
+        else ""
+    )
+    print(
+        f"{name}: {args.n_layer}x{args.n_embd}, batch {args.batch_size}: real {real:,.0f} tok/s, bare {bare:,.0f} tok/s, ratio {real / bare:.2f}{mfu}"
+    )

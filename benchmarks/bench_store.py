@@ -51,12 +51,19 @@ for name, spec in common.DOMAINS.items():
     stem = os.path.join(cli.dir, name)
     placeholder = stem + ".npz"
     if not os.path.exists(placeholder):  # a real, tiny dataset of the domain: it only anchors the hash
-        np.savez(placeholder, observations=np.zeros((2, spec.obs_dim), np.float32), actions=np.zeros((2, spec.act_dim), np.float32),
-                 episode_starts=np.array([True, False]))
+        np.savez(
+            placeholder,
+            observations=np.zeros((2, spec.obs_dim), np.float32),
+            actions=np.zeros((2, spec.act_dim), np.float32),
+            episode_starts=np.array([True, False]),
+        )
     digest = hashlib.sha256(open(placeholder, "rb").read()).hexdigest()
     meta = {"dataset_sha256": digest, "tokenizer": asdict(tokenizer), "domain": name, "format": 1}  # what token_store checks
     try:
-        if json.load(open(stem + ".tokens.json")) == meta and np.load(stem + ".tokens.npy", mmap_mode="r").shape == (n_steps, spec.step_len):
+        if json.load(open(stem + ".tokens.json")) == meta and np.load(stem + ".tokens.npy", mmap_mode="r").shape == (
+            n_steps,
+            spec.step_len,
+        ):
             continue  # made by an earlier run of this benchmark
     except OSError:
         pass
@@ -93,8 +100,22 @@ del data
 
 # ------------------------------------------------------------------------------ a pre-training run on it
 epochs = cli.steps * args.batch_size * args.context_len / train_tokens
-cmd = [sys.executable, os.path.join(ROOT, "pasta_cbert.py"), "--data-dir", cli.dir, "--epochs", f"{epochs:.3g}",
-       "--eval-interval", "20", "--save-interval", "100000", "--wandb-mode", "disabled", "--exp-name", "bench_store"]
+cmd = [
+    sys.executable,
+    os.path.join(ROOT, "pasta_cbert.py"),
+    "--data-dir",
+    cli.dir,
+    "--epochs",
+    f"{epochs:.3g}",
+    "--eval-interval",
+    "20",
+    "--save-interval",
+    "100000",
+    "--wandb-mode",
+    "disabled",
+    "--exp-name",
+    "bench_store",
+]
 t0 = time.time()
 out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
 if out.returncode:
@@ -103,6 +124,8 @@ peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # KiB 
 ckpt = [line.split("done: ")[1] for line in out.stdout.splitlines() if line.startswith("done: ")][0]
 records = [json.loads(line) for line in open(os.path.join(os.path.dirname(ckpt), "metrics.jsonl"))]
 trainer = float(np.median([r["tokens_per_second"] for r in records[1:]] or [records[0]["tokens_per_second"]]))
-print(f"pasta_cbert.py on the store: {records[-1]['step']} steps in {time.time() - t0:.0f} s, peak RSS {peak_gb:.2f} GB "
-      f"(target < 3), training {trainer:,.0f} tokens/s")
+print(
+    f"pasta_cbert.py on the store: {records[-1]['step']} steps in {time.time() - t0:.0f} s, peak RSS {peak_gb:.2f} GB "
+    f"(target < 3), training {trainer:,.0f} tokens/s"
+)
 print(f"sampler / trainer at batch {args.batch_size}: {sampler[64] / trainer:.1f}x (target >= 10)")

@@ -38,9 +38,21 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # end, instead of a long file starting last while the other worker idles. One exception: test_collect_sac.py second, so that the two
 # workers start on different compiles; test_downstream_bc.py then finds the evaluation test_downstream_resume.py compiled in the cache
 # (started together, both compiled it: 2 x 30 s).
-SLOWEST_FIRST = ["test_downstream_resume.py", "test_collect_sac.py", "test_downstream_bc.py", "test_pretrain.py", "test_study.py", "test_downstream.py",
-                 "test_variant.py", "test_zeroshot.py", "test_report.py", "test_modality.py", "test_export_minari.py", "test_common.py",
-                 "test_forkserver.py"]
+SLOWEST_FIRST = [
+    "test_downstream_resume.py",
+    "test_collect_sac.py",
+    "test_downstream_bc.py",
+    "test_pretrain.py",
+    "test_study.py",
+    "test_downstream.py",
+    "test_variant.py",
+    "test_zeroshot.py",
+    "test_report.py",
+    "test_modality.py",
+    "test_export_minari.py",
+    "test_common.py",
+    "test_forkserver.py",
+]
 
 
 def pytest_collection_modifyitems(items):
@@ -69,15 +81,36 @@ def write_synthetic_dataset(folder, domain, episodes=6, length=60, seed=0):
     n = episodes * length
     ends = np.zeros(n, bool)
     ends[length - 1 :: length] = True
-    meta = {"domain": domain, "expert_return": 100.0, "random_return": 0.0, "obs_names": list(spec.obs_names), "act_names": list(spec.act_names),
-            "num_transitions": n, "num_episodes": episodes, "dataset_mean_return": float(length), "seeds": [1], "steps_per_agent": n,
-            "backend": "spring", "wall_time_s": 60.0, "zero_action_return": 20.0,
-            "learning_curve": [[n // 2, [10.0, 20.0, 0.0], [5.0, 60.0, 3.0]], [n, [90.0, 20.0, 0.0], [60.0, 60.0, 3.0]]]}
-    np.savez(os.path.join(folder, f"{domain}.npz"), metadata=np.array(json.dumps(meta)), observations=np.array(obs, np.float32),
-             actions=np.array(act, np.float32), rewards=np.ones(n, np.float32), terminals=np.zeros(n, bool), timeouts=ends,
-             episode_starts=np.array(starts), final_observations=np.array(final, np.float32),
-             episode_returns=np.full(episodes, float(length), np.float32), episode_lengths=np.full(episodes, length),
-             episode_agents=np.zeros(episodes, np.int16))
+    meta = {
+        "domain": domain,
+        "expert_return": 100.0,
+        "random_return": 0.0,
+        "obs_names": list(spec.obs_names),
+        "act_names": list(spec.act_names),
+        "num_transitions": n,
+        "num_episodes": episodes,
+        "dataset_mean_return": float(length),
+        "seeds": [1],
+        "steps_per_agent": n,
+        "backend": "spring",
+        "wall_time_s": 60.0,
+        "zero_action_return": 20.0,
+        "learning_curve": [[n // 2, [10.0, 20.0, 0.0], [5.0, 60.0, 3.0]], [n, [90.0, 20.0, 0.0], [60.0, 60.0, 3.0]]],
+    }
+    np.savez(
+        os.path.join(folder, f"{domain}.npz"),
+        metadata=np.array(json.dumps(meta)),
+        observations=np.array(obs, np.float32),
+        actions=np.array(act, np.float32),
+        rewards=np.ones(n, np.float32),
+        terminals=np.zeros(n, bool),
+        timeouts=ends,
+        episode_starts=np.array(starts),
+        final_observations=np.array(final, np.float32),
+        episode_returns=np.full(episodes, float(length), np.float32),
+        episode_lengths=np.full(episodes, length),
+        episode_agents=np.zeros(episodes, np.int16),
+    )
 
 
 @pytest.fixture(scope="session")
@@ -96,9 +129,16 @@ def fork_server():
     answer it has written and none is read ahead (Started.poll)."""
     global _FORK_SERVER
     if _FORK_SERVER is None or _FORK_SERVER.poll() is not None:
-        server_env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}  # each script's torch threads are set after the fork
-        _FORK_SERVER = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "forkserver.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                        bufsize=0, env=server_env)
+        server_env = {
+            k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"
+        }  # each script's torch threads are set after the fork
+        _FORK_SERVER = subprocess.Popen(
+            [sys.executable, os.path.join(ROOT, "tests", "forkserver.py")],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            bufsize=0,
+            env=server_env,
+        )
         assert json.loads(_FORK_SERVER.stdout.readline()) == {"ready": True}
     return _FORK_SERVER
 
@@ -118,7 +158,9 @@ class Started:
             open(name, "w").close()
         if os.environ.get("PASTA_TESTS_FORK", "1") == "0":
             with open(self._files[0], "w") as out, open(self._files[1], "w") as err:
-                self._popen = subprocess.Popen(self.args, cwd=str(cwd), env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err)
+                self._popen = subprocess.Popen(
+                    self.args, cwd=str(cwd), env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err
+                )
             self.pid = self._popen.pid
             return
         request = {"argv": self.args[1:], "cwd": str(cwd), "env": env, "stdout": self._files[0], "stderr": self._files[1]}
@@ -169,7 +211,9 @@ def run_python(argv, cwd, env, timeout=600):
 
 def start_script(script, *argv, cwd, env=None):
     """One of the repository's scripts started (Started), wandb off, one torch thread; env={"NAME": None}: the script runs without NAME."""
-    full_env = {k: v for k, v in dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {})).items() if v is not None}
+    full_env = {
+        k: v for k, v in dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1", **(env or {})).items() if v is not None
+    }
     return Started([os.path.join(ROOT, script), *argv], cwd=cwd, env=full_env)
 
 
@@ -180,39 +224,89 @@ def run_script(script, *argv, cwd, env=None, timeout=600):
 
 # ------------------------------------------------------------------------------------ downstream runs
 
-TINY_PRETRAIN = ["--n-layer", "2", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
-        "--wandb-mode", "disabled"]
+TINY_PRETRAIN = [
+    "--n-layer",
+    "2",
+    "--n-head",
+    "2",
+    "--n-embd",
+    "32",
+    "--batch-size",
+    "16",
+    "--eval-interval",
+    "5",
+    "--eval-batches",
+    "2",
+    "--wandb-mode",
+    "disabled",
+]
 # the downstream tests' budget: every one of them evaluates the 16 settings x 2 envs for 20 steps, one compiled Brax program
-FAST = ["--num-steps", "6", "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20", "--bootstrap-reps", "50", "--val-interval", "3",
-        "--save-model", "--wandb-mode", "disabled"]
+FAST = [
+    "--num-steps",
+    "6",
+    "--batch-size",
+    "8",
+    "--seeds",
+    "2",
+    "--num-eval-envs",
+    "2",
+    "--episode-length",
+    "20",
+    "--bootstrap-reps",
+    "50",
+    "--val-interval",
+    "3",
+    "--save-model",
+    "--wandb-mode",
+    "disabled",
+]
 
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(synthetic_data, tmp_path_factory):
     """A tiny C-BERT pre-trained on hopper and ant (synthetic data), once per worker, for the downstream tests."""
     out = tmp_path_factory.mktemp("pre")
-    proc = run_script("pasta_cbert.py", "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY_PRETRAIN, "--epochs", "0.3", cwd=out)
+    proc = run_script(
+        "pasta_cbert.py",
+        "--domains",
+        "hopper,ant",
+        "--data-dir",
+        str(synthetic_data),
+        *TINY_PRETRAIN,
+        "--epochs",
+        "0.3",
+        cwd=out,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (out / "runs").iterdir()
     return run_dir / "checkpoint.pt"
 
 
 def run_downstream(script, tmp_path, synthetic_data, *argv):
-    proc = run_script(script, "--domain", "hopper", "--data-dir", str(synthetic_data), *FAST, *argv, cwd=tmp_path,
-                      env={"MUJOCO_GL": None})  # --capture-video renders through the script's own default (EGL)
+    proc = run_script(
+        script, "--domain", "hopper", "--data-dir", str(synthetic_data), *FAST, *argv, cwd=tmp_path, env={"MUJOCO_GL": None}
+    )  # --capture-video renders through the script's own default (EGL)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = [d for d in (tmp_path / "runs").iterdir() if "downstream" in d.name]
     return run_dir, json.load(open(run_dir / "scores.json"))
 
 
 def check_scores(out, seeds=(1, 2)):
-    assert {(s["task"], s["seed"]) for s in out["scores"]} == {(t, s) for t in ("standard", "sensor_failure", "dynamics_change") for s in seeds}
+    assert {(s["task"], s["seed"]) for s in out["scores"]} == {
+        (t, s) for t in ("standard", "sensor_failure", "dynamics_change") for s in seeds
+    }
     assert len(out["scores"]) == 16 * len(seeds) and all(np.isfinite(s["score"]) for s in out["scores"])
     # the held-out (open-loop) action error beside each closed-loop score, and its curve
-    assert all(np.isfinite(s["held_out_mse"]) and s["held_out_mse"] == out["held_out_curves"][str(s["seed"])][-1][2] for s in out["scores"])
+    assert all(
+        np.isfinite(s["held_out_mse"]) and s["held_out_mse"] == out["held_out_curves"][str(s["seed"])][-1][2]
+        for s in out["scores"]
+    )
     steps = out["args"]["num_steps"]
-    assert all([c[0] for c in curve] == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
-               for curve in out["held_out_curves"].values())
+    assert all(
+        [c[0] for c in curve]
+        == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
+        for curve in out["held_out_curves"].values()
+    )
     assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
 
 
@@ -221,7 +315,7 @@ def check_finetuned(run_dir, out, checkpoint):
     error with the policy's own past actions differs from the dataset's (it does unless --past-actions mask)."""
     finetune = out["args"]["finetune"]
     before = torch.load(checkpoint, weights_only=False)["model"]
-    after = {k[len("encoder."):]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
+    after = {k[len("encoder.") :]: v for k, v in torch.load(run_dir / "policy_seed1.pt").items() if k.startswith("encoder.")}
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     own = {int(k): v for k, v in out["held_out_mse_own_actions"].items()}
     for seed, curve in out["held_out_curves"].items():

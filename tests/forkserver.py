@@ -22,9 +22,31 @@ import sys
 import threading
 import traceback
 
-PRELOAD = ["numpy", "torch", "torch._dynamo", "torch.nn", "torch.optim", "tyro", "tqdm", "wandb", "jax", "jax.numpy", "flax.linen", "optax", "brax",
-           "brax.envs", "brax.io.mjcf", "mujoco", "imageio", "matplotlib", "rliable.library", "rliable.metrics"]
-BASE_PATH = [p for p in sys.path[1:] if p not in os.environ.get("PYTHONPATH", "").split(os.pathsep)]  # the interpreter's own entries
+PRELOAD = [
+    "numpy",
+    "torch",
+    "torch._dynamo",
+    "torch.nn",
+    "torch.optim",
+    "tyro",
+    "tqdm",
+    "wandb",
+    "jax",
+    "jax.numpy",
+    "flax.linen",
+    "optax",
+    "brax",
+    "brax.envs",
+    "brax.io.mjcf",
+    "mujoco",
+    "imageio",
+    "matplotlib",
+    "rliable.library",
+    "rliable.metrics",
+]
+BASE_PATH = [
+    p for p in sys.path[1:] if p not in os.environ.get("PYTHONPATH", "").split(os.pathsep)
+]  # the interpreter's own entries
 SERVER_ENV = dict(os.environ)  # the environment JAX read its JAX_* variables from
 
 
@@ -33,15 +55,26 @@ def run(request):
     os.chdir(request["cwd"])
     os.environ.clear()
     os.environ.update(request["env"])
-    for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, request["stdout"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
-                            (2, request["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)):
+    for fd, path, flags in (
+        (0, os.devnull, os.O_RDONLY),
+        (1, request["stdout"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
+        (2, request["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
+    ):
         os.dup2(os.open(path, flags, 0o644), fd)
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C raises KeyboardInterrupt, as in a python started from a shell, even
+    signal.signal(
+        signal.SIGINT, signal.default_int_handler
+    )  # Ctrl-C raises KeyboardInterrupt, as in a python started from a shell, even
     # where the tests run with SIGINT ignored (nohup ... &), which the server inherited
     script = request["argv"][0]
     sys.argv = list(request["argv"])
-    sys.path[:] = [os.path.dirname(os.path.abspath(script))] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p] + BASE_PATH
-    if "OMP_NUM_THREADS" in os.environ:  # a fresh interpreter's torch reads it when it loads; this one loaded before the variable was set
+    sys.path[:] = (
+        [os.path.dirname(os.path.abspath(script))]
+        + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        + BASE_PATH
+    )
+    if (
+        "OMP_NUM_THREADS" in os.environ
+    ):  # a fresh interpreter's torch reads it when it loads; this one loaded before the variable was set
         import torch
 
         torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))

@@ -15,7 +15,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def run_script(*argv, cwd=ROOT, log_compiles=False):
-    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # --capture-video renders through the script's own default (EGL)
+    env = {
+        k: v for k, v in os.environ.items() if k != "MUJOCO_GL"
+    }  # --capture-video renders through the script's own default (EGL)
     if log_compiles:  # JAX names each program it compiles on stderr
         env["JAX_LOG_COMPILES"] = "1"
     return run_python([os.path.join(ROOT, "collect_sac.py"), *argv], cwd=cwd, env=env, timeout=900)
@@ -45,14 +47,39 @@ def test_split_episodes():
 
 
 def test_clearly_above():
-    assert clearly_above(2100, [1000, 100]) and not clearly_above(1400, [1000, 100])  # hopper standing still returns about 1000
+    assert clearly_above(2100, [1000, 100]) and not clearly_above(
+        1400, [1000, 100]
+    )  # hopper standing still returns about 1000
     assert clearly_above(150, [0, -100]) and not clearly_above(90, [0, -100])  # halfcheetah: 100 above a reference near 0
 
 
 # a tiny run: 2 chunks of 50 iterations x 8 envs (the first on random actions), evaluated after each (spring: the cheapest Brax backend to trace and compile)
-TINY = ["--domains", "hopper", "--backend", "spring", "--num-agents", "2", "--total-timesteps", "800", "--num-envs", "8",
-        "--learning-starts", "400", "--episode-length", "50", "--chunk-steps", "50", "--num-eval-envs", "4", "--buffer-size", "4000",
-        "--eval-interval", "400", "--wandb-mode", "disabled"]
+TINY = [
+    "--domains",
+    "hopper",
+    "--backend",
+    "spring",
+    "--num-agents",
+    "2",
+    "--total-timesteps",
+    "800",
+    "--num-envs",
+    "8",
+    "--learning-starts",
+    "400",
+    "--episode-length",
+    "50",
+    "--chunk-steps",
+    "50",
+    "--num-eval-envs",
+    "4",
+    "--buffer-size",
+    "4000",
+    "--eval-interval",
+    "400",
+    "--wandb-mode",
+    "disabled",
+]
 
 
 @pytest.fixture(scope="module")
@@ -73,13 +100,19 @@ def test_the_expert_is_kept_and_rendered(tiny_dataset):
         info = json.loads(str(f["info"]))
         kernels = {k: f[k].shape for k in f.files if k.endswith("kernel")}
     assert info["obs_dim"] == 11 and info["act_dim"] == 3 and len(info["seeds"]) == 2
-    assert sorted(kernels.values()) == sorted([(2, 11, 256), (2, 256, 256), (2, 256, 3), (2, 256, 3)])  # 2 agents: two hidden layers, mean, log std
+    assert sorted(kernels.values()) == sorted(
+        [(2, 11, 256), (2, 256, 256), (2, 256, 3), (2, 256, 3)]
+    )  # 2 agents: two hidden layers, mean, log std
     (video,) = (out / "videos").glob("*/hopper_expert.mp4")
     frames = imageio.mimread(str(video))
     assert 0 < len(frames) <= 50 and frames[0].shape == (240, 320, 3) and f"{len(frames)} steps" in proc.stdout
     # each program compiled once: training, evaluation, and the video's reset, actor and step (placed and typed as their inputs
     # come back from the step, which compiled twice before)
-    compiled = [name for name in ("train_chunk", "evaluate", "reset", "<lambda>") for _ in range(proc.stderr.count(f"Compiling jit({name}) "))]
+    compiled = [
+        name
+        for name in ("train_chunk", "evaluate", "reset", "<lambda>")
+        for _ in range(proc.stderr.count(f"Compiling jit({name}) "))
+    ]
     assert compiled == ["train_chunk", "evaluate", "reset", "<lambda>", "<lambda>"], compiled
 
 
@@ -88,8 +121,24 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     out, _ = tiny_dataset
     d = np.load(out / "hopper.npz")
     meta = json.loads(str(d["metadata"]))
-    for key in ("brax_version", "backend", "sac", "seeds", "steps_per_agent", "wall_time_s", "command", "obs_names", "act_names",
-                "expert_return", "random_return", "zero_action_return", "learning_curve", "num_transitions", "num_episodes", "dataset_mean_return"):
+    for key in (
+        "brax_version",
+        "backend",
+        "sac",
+        "seeds",
+        "steps_per_agent",
+        "wall_time_s",
+        "command",
+        "obs_names",
+        "act_names",
+        "expert_return",
+        "random_return",
+        "zero_action_return",
+        "learning_curve",
+        "num_transitions",
+        "num_episodes",
+        "dataset_mean_return",
+    ):
         assert key in meta, key
     assert meta["seeds"] == [1, 2] and meta["steps_per_agent"] == 800 and meta["backend"] == "spring"
     assert len(meta["obs_names"]) == 11 and len(meta["act_names"]) == 3
@@ -118,7 +167,9 @@ def test_tiny_run_writes_a_valid_dataset(tiny_dataset):
     assert meta["expert_eval_steps"] == [800]  # the evaluations within the kept data's span (the last 20%)
     np.testing.assert_allclose(meta["expert_return"], np.mean(meta["learning_curve"][-1][1][:2]), rtol=1e-6)
     np.testing.assert_allclose(meta["zero_action_return"], np.mean([c[1][2] for c in meta["learning_curve"]]), rtol=1e-6)
-    np.testing.assert_allclose(meta["dataset_mean_return"], np.average(d["episode_returns"], weights=d["episode_lengths"]), rtol=1e-5)
+    np.testing.assert_allclose(
+        meta["dataset_mean_return"], np.average(d["episode_returns"], weights=d["episode_lengths"]), rtol=1e-5
+    )
     with np.load(out / "checkpoints" / "hopper.npz") as f:  # kept, at the last step: a larger --total-timesteps would train on
         assert json.loads(str(f["info"]))["it"] * 8 == 800
 
@@ -139,15 +190,23 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     assert not (tmp_path / "hopper.npz").exists()
     with np.load(ckpt) as f:
         info = json.loads(str(f["info"]))
-    assert 50 <= info["it"] < 100 and all(c[0] <= info["it"] * 8 for c in info["curve"])  # stopped after a chunk, before the end
+    assert 50 <= info["it"] < 100 and all(
+        c[0] <= info["it"] * 8 for c in info["curve"]
+    )  # stopped after a chunk, before the end
     # resuming with other settings is refused in one line
     other = run_python([*argv[:-2], "--num-envs", "4"], cwd=tmp_path, env=dict(os.environ))
-    assert other.returncode != 0 and "was written with other settings (--num-envs 8)" in other.stderr and "Traceback" not in other.stderr
+    assert (
+        other.returncode != 0
+        and "was written with other settings (--num-envs 8)" in other.stderr
+        and "Traceback" not in other.stderr
+    )
     done = run_python(argv, cwd=tmp_path, env=dict(os.environ), timeout=900)
     assert done.returncode == 0 and f"resuming from {ckpt} at {info['it'] * 8:,} steps" in done.stdout, done.stderr[-3000:]
     a, b = np.load(reference / "hopper.npz"), np.load(tmp_path / "hopper.npz")
     meta_a, meta_b = json.loads(str(a["metadata"])), json.loads(str(b["metadata"]))
-    assert meta_b["steps_per_agent"] == 800 and meta_b["learning_curve"] == meta_a["learning_curve"]  # continued, not restarted
+    assert (
+        meta_b["steps_per_agent"] == 800 and meta_b["learning_curve"] == meta_a["learning_curve"]
+    )  # continued, not restarted
     for k in a.files:
         if k != "metadata":
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -164,13 +223,16 @@ def test_existing_output_is_refused(tiny_dataset):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("argv, message", [
-    (["--domains", "humanoid"], "unknown domain"),
-    (["--total-timesteps", "0"], "--total-timesteps must be positive"),
-    (["--num-envs", "-2"], "--num-envs must be positive"),
-    (["--keep-fraction", "1.5"], "--keep-fraction must be in (0, 1]"),
-    (["--backend", "pbd"], "unknown --backend"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--domains", "humanoid"], "unknown domain"),
+        (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+        (["--num-envs", "-2"], "--num-envs must be positive"),
+        (["--keep-fraction", "1.5"], "--keep-fraction must be in (0, 1]"),
+        (["--backend", "pbd"], "unknown --backend"),
+    ],
+)
 def test_bad_input_is_one_line_and_non_zero(tmp_path, argv, message):
     proc = run_script(*argv, "--output-dir", str(tmp_path), "--wandb-mode", "disabled", cwd=str(tmp_path))
     assert proc.returncode != 0

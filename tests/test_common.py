@@ -9,7 +9,6 @@ import torch
 import common
 from common import DOMAINS, KIND_ACTION, KIND_ENV, KIND_PAD, KIND_STATE, Tokenizer, Transformer, TransformerConfig
 
-
 # ---------------------------------------------------------------------------------------------- domains
 
 
@@ -80,7 +79,9 @@ def test_float32_input_gives_the_same_bins_on_both_paths():
     tok = Tokenizer()
     x = np.random.default_rng(0).normal(0, 3, 2_000_000).astype(np.float32)
     np.testing.assert_array_equal(tok.encode(torch.from_numpy(x)).numpy(), tok.encode(x))
-    edges = tok.inverse_mu_law(np.linspace(-1, 1, tok.num_bins + 1)).astype(np.float32)  # values at the bin edges, rounded to float32
+    edges = tok.inverse_mu_law(np.linspace(-1, 1, tok.num_bins + 1)).astype(
+        np.float32
+    )  # values at the bin edges, rounded to float32
     near = np.concatenate([np.nextafter(edges, -np.inf), edges, np.nextafter(edges, np.inf)]).astype(np.float32)
     np.testing.assert_array_equal(tok.encode(torch.from_numpy(near)).numpy(), tok.encode(near))
 
@@ -262,6 +263,7 @@ def test_one_query_in_the_last_block_gives_that_position_of_the_full_output(caus
 def reference_forward(model, tokens, components, valid, causal):
     """The transformer as it was written before its CPU speed-ups (issue 39): rotary tables made per layer for queries and keys apart, the
     half-split rotation by slices and a cat, a (B, 1, T, T) mask with the diagonal, and the plain head; the same weights."""
+
     def rotary(x):
         T, hd = x.shape[-2], x.shape[-1]
         inv_freq = 1.0 / model.cfg.rope_base ** (torch.arange(0, hd, 2, dtype=torch.float32) / hd)
@@ -294,7 +296,10 @@ def test_speed_ups_keep_the_maths(causal):
     targets = torch.randint(0, 1024, tokens.shape)
     weights = torch.randn(*tokens.shape, model.cfg.n_embd)
     grads = []
-    for forward in (lambda: model(tokens, comps, valid, causal), lambda: reference_forward(model, tokens, comps, valid, causal)):
+    for forward in (
+        lambda: model(tokens, comps, valid, causal),
+        lambda: reference_forward(model, tokens, comps, valid, causal),
+    ):
         model.zero_grad()
         hidden = forward()
         loss = torch.nn.functional.cross_entropy(model.logits(hidden[valid]), targets[valid]) + (hidden * weights)[valid].sum()
@@ -306,7 +311,9 @@ def test_speed_ups_keep_the_maths(causal):
         torch.testing.assert_close(new_grads[name], old_grads[name], rtol=1e-4, atol=1e-5, msg=name)
     query = valid.sum(1) - 1
     with torch.no_grad():
-        torch.testing.assert_close(model(tokens, comps, valid, causal, query=query), old[torch.cumsum(valid.sum(1), 0) - 1], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(
+            model(tokens, comps, valid, causal, query=query), old[torch.cumsum(valid.sum(1), 0) - 1], rtol=1e-5, atol=1e-5
+        )
 
 
 def test_bin_cross_entropy_equals_pytorchs():
@@ -417,10 +424,19 @@ def test_token_store_built_by_several_processes_at_once(tmp_path):
     write_synthetic_dataset(str(tmp_path), "hopper", episodes=100, length=1000)
     path = str(tmp_path / "hopper.npz")
     start = time.time() + 6  # every process past its imports before any begins
-    code = ("import sys, time, common; time.sleep(max(0, float(sys.argv[2]) - time.time()));"
-            "common.token_store(sys.argv[1], common.Tokenizer(), 'hopper')")
-    procs = [subprocess.Popen([sys.executable, "-c", code, path, str(start)], stderr=subprocess.PIPE, text=True,
-                              cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) for _ in range(3)]
+    code = (
+        "import sys, time, common; time.sleep(max(0, float(sys.argv[2]) - time.time()));"
+        "common.token_store(sys.argv[1], common.Tokenizer(), 'hopper')"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, path, str(start)],
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        )
+        for _ in range(3)
+    ]
     errors = [p.communicate()[1] for p in procs]
     assert all(p.returncode == 0 for p in procs), errors
     d = np.load(path)

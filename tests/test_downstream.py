@@ -52,7 +52,9 @@ def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
         state = step(state, jnp.repeat(a, 3, 0))
     obs = np.asarray(state.obs)
     assert obs.shape == (3, common.DOMAINS["hopper"].obs_dim)  # the filler env's results are dropped
-    np.testing.assert_allclose(obs[0], obs[2], atol=1e-5)  # the same gravity in two chunks: the same dynamics, each env its own gravity
+    np.testing.assert_allclose(
+        obs[0], obs[2], atol=1e-5
+    )  # the same gravity in two chunks: the same dynamics, each env its own gravity
     assert np.abs(obs[1] - obs[0]).max() > 1e-2
 
 
@@ -67,7 +69,9 @@ def test_the_time_limit_runs_in_the_evaluation_env(hopper_env):
         assert float(state.info["truncation"].max()) == 0.0, t
         state = step(state, jnp.zeros((3, 3)))
     alive = np.asarray(state.info["steps"]) == 30  # envs that did not fall: ended by the time limit
-    assert alive.any() and (np.asarray(state.info["truncation"])[alive] == 1).all() and (np.asarray(state.done)[alive] == 1).all()
+    assert (
+        alive.any() and (np.asarray(state.info["truncation"])[alive] == 1).all() and (np.asarray(state.done)[alive] == 1).all()
+    )
 
 
 @pytest.mark.slow
@@ -83,8 +87,14 @@ def test_the_step_compiles_once_however_its_inputs_were_made(hopper_env, caplog)
     state = step(reset(jax.random.split(jax.random.PRNGKey(0), 3)), jnp.zeros((3, 3)))  # compiled here if no test before did
     with jax.log_compiles(True), caplog.at_level(logging.WARNING):
         state = step(state, jax.dlpack.from_dlpack(torch.zeros(3, 3)))
-        state = step(step(reset(jnp.stack([jax.random.PRNGKey(1)] * 3)), jax.dlpack.from_dlpack(torch.zeros(3, 3))), jnp.ones((3, 3)))
-    assert not [r.getMessage()[:80] for r in caplog.records if "Compiling jit(<lambda>)" in r.getMessage() or "Compiling jit(reset)" in r.getMessage()]
+        state = step(
+            step(reset(jnp.stack([jax.random.PRNGKey(1)] * 3)), jax.dlpack.from_dlpack(torch.zeros(3, 3))), jnp.ones((3, 3))
+        )
+    assert not [
+        r.getMessage()[:80]
+        for r in caplog.records
+        if "Compiling jit(<lambda>)" in r.getMessage() or "Compiling jit(reset)" in r.getMessage()
+    ]
 
 
 class Recorder(nn.Module):
@@ -180,18 +190,22 @@ def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
         def policy(obs=None):  # plays the same actions whatever it reads: the trajectories agree between the two runs
             obs_seen.append(obs.clone())
             return torch.zeros(len(obs), 3) + 0.1
+
         D.rollout(policy, reset, step, keep, 7, H, spec, tok, None, "cpu", fill=fill)
         seen[value] = torch.stack([o[:2] for o in obs_seen if len(o) == 3])  # (T, 2 envs, K) while all three live
     for t in range(len(seen["zero"])):
         assert seen["zero"][t, 1, 2] == 0.0 and seen["mean"][t, 1, 2] == mean[2]  # the failed coordinate, at every step
         others = [k for k in range(spec.obs_dim) if k != 2]
-        assert torch.equal(seen["zero"][t, 1, others], seen["mean"][t, 1, others]) and torch.equal(seen["zero"][t, 0], seen["mean"][t, 0])
+        assert torch.equal(seen["zero"][t, 1, others], seen["mean"][t, 1, others]) and torch.equal(
+            seen["zero"][t, 0], seen["mean"][t, 0]
+        )
     assert seen["zero"][:, 0, 2].abs().sum() > 0  # env 0's sensor 2 still reads the world
     policy = Recorder(3, H)
 
     def windows(tokens, first, ends):
         policy.envs = ends // H
         return common.cut_windows(tokens, first, ends, "hopper", tok, 128)
+
     D.rollout(policy, reset, step, keep, 5, H, spec, tok, windows, "cpu", mask_failed=True)
     last, envs = policy.seen[-1]
     for row, env in enumerate(envs.tolist()):
@@ -206,11 +220,23 @@ def test_the_mlp_on_bins_sees_the_observations_the_transformer_sees():
     spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
     obs = torch.from_numpy(np.random.default_rng(0).normal(size=(64, spec.obs_dim)).astype(np.float32))
     torch.manual_seed(0)
-    raw = D.Policy(None, D.Args(baseline="mlp"), spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False, tokenizer=tok)
-    bins = D.Policy(None, D.Args(baseline="mlp", mlp_input="bins"), spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False, tokenizer=tok)
+    raw = D.Policy(
+        None, D.Args(baseline="mlp"), spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False, tokenizer=tok
+    )
+    bins = D.Policy(
+        None,
+        D.Args(baseline="mlp", mlp_input="bins"),
+        spec,
+        np.zeros(spec.obs_dim),
+        np.ones(spec.obs_dim),
+        causal=False,
+        tokenizer=tok,
+    )
     bins.load_state_dict(raw.state_dict())  # the same weights: only the input differs
     seen = tok.decode(tok.encode(obs))
-    assert torch.equal(bins(obs=obs), raw(obs=seen)) and torch.equal(bins(obs=seen), raw(obs=seen))  # bin centres stay in their bins
+    assert torch.equal(bins(obs=obs), raw(obs=seen)) and torch.equal(
+        bins(obs=seen), raw(obs=seen)
+    )  # bin centres stay in their bins
     assert (bins(obs=obs) - raw(obs=obs)).abs().max() > 1e-4
 
 
@@ -240,20 +266,25 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
     assert trunk.shape == (len(obs), ckpt["model_config"]["context_len"], encoder.cfg.n_embd)
     with torch.no_grad():
         w = windows(ends)
-        assert torch.allclose(policy(trunk=trunk[ends], window={"valid": w["valid"], "length": w["length"]}), policy(window=w), atol=1e-5)
+        assert torch.allclose(
+            policy(trunk=trunk[ends], window={"valid": w["valid"], "length": w["length"]}), policy(window=w), atol=1e-5
+        )
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("argv, message", [
-    (["--checkpoint", "missing.pt"], "not found"),
-    (["--checkpoint", "CKPT", "--domain", "walker2d"], "not in the checkpoint"),
-    (["--checkpoint", "CKPT", "--num-sensors", "12"], "out of range"),
-    (["--checkpoint", "CKPT", "--gravities", "1.0", "-4"], "must be positive"),
-    (["--baseline", "none"], "--checkpoint is needed"),
-    (["--checkpoint", "CKPT", "--mlp-input", "bins"], "--mlp-input is the raw MLP's"),
-    (["--baseline", "mlp", "--sensor-value", "mask"], "--sensor-value mask needs a component-level checkpoint"),
-    (["--checkpoint", "CKPT", "--sensor-value", "nan"], "unknown --sensor-value"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--checkpoint", "missing.pt"], "not found"),
+        (["--checkpoint", "CKPT", "--domain", "walker2d"], "not in the checkpoint"),
+        (["--checkpoint", "CKPT", "--num-sensors", "12"], "out of range"),
+        (["--checkpoint", "CKPT", "--gravities", "1.0", "-4"], "must be positive"),
+        (["--baseline", "none"], "--checkpoint is needed"),
+        (["--checkpoint", "CKPT", "--mlp-input", "bins"], "--mlp-input is the raw MLP's"),
+        (["--baseline", "mlp", "--sensor-value", "mask"], "--sensor-value mask needs a component-level checkpoint"),
+        (["--checkpoint", "CKPT", "--sensor-value", "nan"], "unknown --sensor-value"),
+    ],
+)
 def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
     argv = [str(tiny_checkpoint) if a == "CKPT" else a for a in argv]
     proc = run_script("downstream_bc.py", "--data-dir", str(synthetic_data), "--wandb-mode", "disabled", *argv, cwd=tmp_path)
@@ -294,10 +325,21 @@ def test_jax_is_told_not_to_preallocate_and_where_to_cache_before_it_is_imported
     import subprocess
     import sys
 
-    check = (f"import os, sys; sys.path.insert(0, {ROOT!r}); import {name}; assert 'jax' not in sys.modules; "
-             "print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'], os.environ['JAX_COMPILATION_CACHE_DIR'])")
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_PYTHON_CLIENT_PREALLOCATE", "JAX_COMPILATION_CACHE_DIR")} | {"HOME": "/home/u"}
-    assert subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True).stdout.strip() == "false /home/u/.cache/pasta/jax"
-    user = subprocess.run([sys.executable, "-c", check], env=env | {"XLA_PYTHON_CLIENT_PREALLOCATE": "true", "JAX_COMPILATION_CACHE_DIR": "/c"},
-                          capture_output=True, text=True)
+    check = (
+        f"import os, sys; sys.path.insert(0, {ROOT!r}); import {name}; assert 'jax' not in sys.modules; "
+        "print(os.environ['XLA_PYTHON_CLIENT_PREALLOCATE'], os.environ['JAX_COMPILATION_CACHE_DIR'])"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_PYTHON_CLIENT_PREALLOCATE", "JAX_COMPILATION_CACHE_DIR")} | {
+        "HOME": "/home/u"
+    }
+    assert (
+        subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True).stdout.strip()
+        == "false /home/u/.cache/pasta/jax"
+    )
+    user = subprocess.run(
+        [sys.executable, "-c", check],
+        env=env | {"XLA_PYTHON_CLIENT_PREALLOCATE": "true", "JAX_COMPILATION_CACHE_DIR": "/c"},
+        capture_output=True,
+        text=True,
+    )
     assert user.stdout.strip() == "true /c", user.stderr[-2000:]  # the compilation cache too: set by then, unless set

@@ -10,9 +10,15 @@ from conftest import check_finetuned, check_scores, run_downstream, run_script
 @pytest.mark.slow
 @pytest.mark.parametrize("finetune", ["probe", "last-layer"])  # full: tests/test_downstream_resume.py's uninterrupted BC run
 def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
-    longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []  # 50 x 8 windows > the 360 steps: the trunk is cached
-    longer += ["--past-actions", "mask"] if finetune == "probe" else []  # no past actions in any window: its own and the dataset's look the same
-    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer)
+    longer = (
+        ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []
+    )  # 50 x 8 windows > the 360 steps: the trunk is cached
+    longer += (
+        ["--past-actions", "mask"] if finetune == "probe" else []
+    )  # no past actions in any window: its own and the dataset's look the same
+    run_dir, out = run_downstream(
+        "downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer
+    )
     check_scores(out)
     check_finetuned(run_dir, out, tiny_checkpoint)
 
@@ -37,16 +43,41 @@ def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
 
 @pytest.mark.slow
 def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
-    argv = ["--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--seeds", "1"]  # every setting: the session's one compiled evaluation
-    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1")
+    argv = [
+        "--checkpoint",
+        str(tiny_checkpoint),
+        "--finetune",
+        "full",
+        "--seeds",
+        "1",
+    ]  # every setting: the session's one compiled evaluation
+    run_dir, out = run_downstream(
+        "downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1"
+    )
     videos = sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir())
     assert videos == ["sensor_1_seed1.mp4", "standard_seed1.mp4"]
     assert (run_dir / "policy_seed1.pt").exists()
     again = tmp_path / "again"
     again.mkdir()
     run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
-    assert [s["score"] for s in out2["scores"]] == [s["score"] for s in out["scores"]]  # the saved policies, evaluated again: the same episodes
-    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx([c[-1][2] for c in out["held_out_curves"].values()])
-    bad = run_script("downstream_bc.py", "--domain", "hopper", "--data-dir", str(synthetic_data), *argv, "--capture-video", "--video-settings", "sensor_11",
-                     "--wandb-mode", "disabled", cwd=tmp_path)
+    assert [s["score"] for s in out2["scores"]] == [
+        s["score"] for s in out["scores"]
+    ]  # the saved policies, evaluated again: the same episodes
+    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx(
+        [c[-1][2] for c in out["held_out_curves"].values()]
+    )
+    bad = run_script(
+        "downstream_bc.py",
+        "--domain",
+        "hopper",
+        "--data-dir",
+        str(synthetic_data),
+        *argv,
+        "--capture-video",
+        "--video-settings",
+        "sensor_11",
+        "--wandb-mode",
+        "disabled",
+        cwd=tmp_path,
+    )
     assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr

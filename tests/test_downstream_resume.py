@@ -8,9 +8,16 @@ from conftest import check_finetuned, check_scores, run_downstream, run_downstre
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("argv", [["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]])
+@pytest.mark.parametrize(
+    "argv", [["--baseline", "mlp"], ["--finetune", "probe", "--num-steps", "50", "--critic-input", "representation"]]
+)
 def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):  # --finetune full: the uninterrupted run below
-    _, out = run_downstream("downstream_td3bc.py", tmp_path, synthetic_data, *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])))
+    _, out = run_downstream(
+        "downstream_td3bc.py",
+        tmp_path,
+        synthetic_data,
+        *(argv + (["--checkpoint", str(tiny_checkpoint)] if "mlp" not in argv else [])),
+    )
     check_scores(out)
     assert out["algorithm"] == "td3bc"
     assert out["critic_input"] == ("representation" if "representation" in argv else "observation")
@@ -25,9 +32,37 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
 
     from conftest import start_script
 
-    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint), "--finetune", "full", "--num-steps", "60",
-            "--batch-size", "8", "--seeds", "2", "--num-eval-envs", "2", "--episode-length", "20",
-            "--val-interval", "20", "--val-samples", "64", "--save-interval", "5", "--bootstrap-reps", "50", "--save-model", "--wandb-mode", "disabled"]
+    argv = [
+        "--domain",
+        "hopper",
+        "--data-dir",
+        str(synthetic_data),
+        "--checkpoint",
+        str(tiny_checkpoint),
+        "--finetune",
+        "full",
+        "--num-steps",
+        "60",
+        "--batch-size",
+        "8",
+        "--seeds",
+        "2",
+        "--num-eval-envs",
+        "2",
+        "--episode-length",
+        "20",
+        "--val-interval",
+        "20",
+        "--val-samples",
+        "64",
+        "--save-interval",
+        "5",
+        "--bootstrap-reps",
+        "50",
+        "--save-model",
+        "--wandb-mode",
+        "disabled",
+    ]
     whole, whole_dir = run_downstream_dir(script, tmp_path / "whole", argv)
     check_scores(whole)  # the uninterrupted run is also each script's full fine-tuning test
     if script == "downstream_bc.py":
@@ -42,7 +77,11 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     proc.send_signal(signal.SIGKILL)
     assert proc.wait().returncode == -signal.SIGKILL  # killed, not ended
     (run_dir,) = (tmp_path / "killed" / "runs").iterdir()
-    assert (run_dir / "seed1.json").exists() and (run_dir / "training_seed2.pt").exists() and not (run_dir / "scores.json").exists()
+    assert (
+        (run_dir / "seed1.json").exists()
+        and (run_dir / "training_seed2.pt").exists()
+        and not (run_dir / "scores.json").exists()
+    )
     if script == "downstream_bc.py":  # (the same code in both)
         bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "61", cwd=tmp_path / "killed")
         assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr

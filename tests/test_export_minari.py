@@ -12,8 +12,16 @@ from conftest import ROOT, run_script, write_synthetic_dataset
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("minari") / "datasets"
-    proc = run_script("export_minari.py", "--data-dir", os.path.join(ROOT, "data", "demo"), "--domains", "hopper", "--root", str(root),
-                      cwd=tmp_path_factory.mktemp("cwd"))
+    proc = run_script(
+        "export_minari.py",
+        "--data-dir",
+        os.path.join(ROOT, "data", "demo"),
+        "--domains",
+        "hopper",
+        "--root",
+        str(root),
+        cwd=tmp_path_factory.mktemp("cwd"),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return root
 
@@ -29,15 +37,23 @@ def test_shipped_hopper_round_trips_through_minari(exported, monkeypatch):
     meta = json.loads(str(d["metadata"]))
     starts = np.flatnonzero(d["episode_starts"])
     stops = np.append(starts[1:], len(d["rewards"]))
-    assert ds.total_episodes == len(starts) == meta["num_episodes"] and ds.total_steps == len(d["rewards"]) == meta["num_transitions"]
+    assert (
+        ds.total_episodes == len(starts) == meta["num_episodes"]
+        and ds.total_steps == len(d["rewards"]) == meta["num_transitions"]
+    )
     for i, episode in enumerate(ds.iterate_episodes()):
         s, e = starts[i], stops[i]
-        np.testing.assert_array_equal(episode.observations, np.concatenate([d["observations"][s:e], d["final_observations"][i : i + 1]]))
+        np.testing.assert_array_equal(
+            episode.observations, np.concatenate([d["observations"][s:e], d["final_observations"][i : i + 1]])
+        )
         np.testing.assert_array_equal(episode.actions, d["actions"][s:e])
         np.testing.assert_array_equal(episode.rewards, d["rewards"][s:e])
         np.testing.assert_array_equal(episode.terminations, d["terminals"][s:e])
         np.testing.assert_array_equal(episode.truncations, d["timeouts"][s:e])
-        assert episode.terminations[-1] != episode.truncations[-1] and not (episode.terminations[:-1] | episode.truncations[:-1]).any()
+        assert (
+            episode.terminations[-1] != episode.truncations[-1]
+            and not (episode.terminations[:-1] | episode.truncations[:-1]).any()
+        )
     # Minari's reference scores are the dataset's; all of our metadata travels with it
     assert ds.storage.metadata["ref_min_score"] == pytest.approx(meta["random_return"])
     assert ds.storage.metadata["ref_max_score"] == pytest.approx(meta["expert_return"])
@@ -59,12 +75,15 @@ def test_existing_dataset_is_refused_then_replaced(exported, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case, message", [
-    ("unknown", "unknown domain"),
-    ("shape", "do not match hopper"),
-    ("episodes", "episode starts and ends do not pair up"),
-    ("root", "pass --root"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("unknown", "unknown domain"),
+        ("shape", "do not match hopper"),
+        ("episodes", "episode starts and ends do not pair up"),
+        ("root", "pass --root"),
+    ],
+)
 def test_bad_input_is_one_clear_line(case, message, tmp_path):
     write_synthetic_dataset(str(tmp_path), "hopper")
     path = tmp_path / "hopper.npz"
@@ -74,8 +93,12 @@ def test_bad_input_is_one_clear_line(case, message, tmp_path):
     if case == "episodes":
         d["timeouts"][59] = False
     np.savez(path, **d)
-    argv = ["--data-dir", str(tmp_path), "--domains", "humanoid" if case == "unknown" else "hopper"] + ([] if case == "root" else ["--root", str(tmp_path / "out")])
+    argv = ["--data-dir", str(tmp_path), "--domains", "humanoid" if case == "unknown" else "hopper"] + (
+        [] if case == "root" else ["--root", str(tmp_path / "out")]
+    )
     proc = run_script("export_minari.py", *argv, cwd=tmp_path, env={"MINARI_DATASETS_PATH": ""})
     assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
-    assert "Traceback" not in proc.stderr and len([line for line in proc.stderr.splitlines() if line.startswith("error:")]) == 1
+    assert (
+        "Traceback" not in proc.stderr and len([line for line in proc.stderr.splitlines() if line.startswith("error:")]) == 1
+    )
     assert not (tmp_path / "out" / "pasta" / "hopper" / "demo-v0").exists()

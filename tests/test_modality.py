@@ -14,7 +14,20 @@ import pasta_mtm
 import pasta_smart
 from conftest import ROOT, run_script
 
-TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2"]
+TINY = [
+    "--n-layer",
+    "1",
+    "--n-head",
+    "2",
+    "--n-embd",
+    "32",
+    "--batch-size",
+    "16",
+    "--eval-interval",
+    "5",
+    "--eval-batches",
+    "2",
+]
 
 
 def step_data(domain, lengths=(30, 12, 40), seed=0):
@@ -56,7 +69,9 @@ def test_step_windows(domain):
         assert rows.tolist() == expected.tolist()
         assert (w["steps"][b, count:] == tok.pad_token).all() and (w["steps"][b, :, spec.step_len :] == tok.pad_token).all()
         kinds = w["kinds"][b].tolist()
-        assert kinds[: 2 * count] == [common.KIND_ENV] + [common.KIND_STATE, common.KIND_ACTION] * (count - 1) + [common.KIND_STATE]
+        assert kinds[: 2 * count] == [common.KIND_ENV] + [common.KIND_STATE, common.KIND_ACTION] * (count - 1) + [
+            common.KIND_STATE
+        ]
         assert set(kinds[2 * count :]) <= {common.KIND_PAD} and w["tokens"][b, 0] == tok.env_token(domain)
 
 
@@ -70,9 +85,11 @@ def test_encoders_and_heads_round_trip_every_domain():
     logits, targets, comps, doms = model.component_logits(hidden, batch, predicted)
     # one prediction per component of every predicted token, the targets are that token's bins
     domain = batch["tokens"][:, 0] - tok.num_bins - 1
-    expected = sum(int(((batch["kinds"][domain == s.index] == common.KIND_STATE) & predicted[domain == s.index]).sum()) * s.obs_dim
-                   + int(((batch["kinds"][domain == s.index] == common.KIND_ACTION) & predicted[domain == s.index]).sum()) * s.act_dim
-                   for s in common.DOMAINS.values())
+    expected = sum(
+        int(((batch["kinds"][domain == s.index] == common.KIND_STATE) & predicted[domain == s.index]).sum()) * s.obs_dim
+        + int(((batch["kinds"][domain == s.index] == common.KIND_ACTION) & predicted[domain == s.index]).sum()) * s.act_dim
+        for s in common.DOMAINS.values()
+    )
     assert logits.shape == (expected, 1024) and targets.shape == comps.shape == doms.shape == (expected,)
     assert (targets < tok.num_bins).all()  # never PAD
     for s in common.DOMAINS.values():
@@ -114,12 +131,22 @@ def test_mtm_masks():
 def test_mtm_loss_covers_every_token_in_training():
     batch, tok = mixed_batch(16)
     model = common.ModalityTransformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32), list(common.DOMAINS))
-    real = ((batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION))
-    (_, train_targets, _, _), = pasta_mtm.objective(model.train(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
-    (_, val_targets, _, _), = pasta_mtm.objective(model.eval(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
+    real = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
+    ((_, train_targets, _, _),) = pasta_mtm.objective(
+        model.train(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0)
+    )
+    ((_, val_targets, _, _),) = pasta_mtm.objective(
+        model.eval(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0)
+    )
     masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
-    components = lambda m: sum(int((m & (batch["kinds"] == kind) & (batch["tokens"][:, :1] == tok.env_token(d))).sum()) * n
-                               for d, s in common.DOMAINS.items() for kind, n in ((common.KIND_STATE, s.obs_dim), (common.KIND_ACTION, s.act_dim)))
+
+    def components(m):
+        return sum(
+            int((m & (batch["kinds"] == kind) & (batch["tokens"][:, :1] == tok.env_token(d))).sum()) * n
+            for d, s in common.DOMAINS.items()
+            for kind, n in ((common.KIND_STATE, s.obs_dim), (common.KIND_ACTION, s.act_dim))
+        )
+
     assert len(train_targets) == components(real) and len(val_targets) == components(masked) < len(train_targets)
 
 
@@ -160,28 +187,67 @@ def test_tiny_run_checkpoint_rebuilds_a_modality_model(script, synthetic_data, t
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert ckpt["tokenization"] == "modality" and ckpt["objective"] == script[len("pasta_"):-3]
+    assert ckpt["tokenization"] == "modality" and ckpt["objective"] == script[len("pasta_") : -3]
     model = common.ModalityTransformer(common.TransformerConfig(**ckpt["model_config"]), list(ckpt["domains"]))
     model.load_state_dict(ckpt["model"])
     # the representation T(s_t) is the hidden state of the last state token, at length - 1
     steps, start, tok = step_data("hopper")
-    w = common.cut_step_windows(steps, start, np.array([20]), "hopper", tok, ckpt["args"]["context_steps"] or common.matching_steps("hopper"))
+    w = common.cut_step_windows(
+        steps, start, np.array([20]), "hopper", tok, ckpt["args"]["context_steps"] or common.matching_steps("hopper")
+    )
     with torch.no_grad():
         rep = model(w)[0, int(w["length"][0]) - 1]
     assert rep.shape == (32,) and torch.isfinite(rep).all() and w["kinds"][0, int(w["length"][0]) - 1] == common.KIND_STATE
     records = [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
     assert records[-1]["step"] == ckpt["step"] and np.isfinite(records[-1]["val/loss"])
-    refused = run_script("downstream_bc.py", "--checkpoint", str(run_dir / "checkpoint.pt"), "--domain", "hopper", "--data-dir", str(synthetic_data),
-                         "--sensor-value", "mask", "--wandb-mode", "disabled", cwd=tmp_path)  # a modality-level model has no MASK token per sensor
-    assert refused.returncode != 0 and "--sensor-value mask needs a component-level checkpoint" in refused.stderr and "Traceback" not in refused.stderr
+    refused = run_script(
+        "downstream_bc.py",
+        "--checkpoint",
+        str(run_dir / "checkpoint.pt"),
+        "--domain",
+        "hopper",
+        "--data-dir",
+        str(synthetic_data),
+        "--sensor-value",
+        "mask",
+        "--wandb-mode",
+        "disabled",
+        cwd=tmp_path,
+    )  # a modality-level model has no MASK token per sensor
+    assert (
+        refused.returncode != 0
+        and "--sensor-value mask needs a component-level checkpoint" in refused.stderr
+        and "Traceback" not in refused.stderr
+    )
 
 
 @pytest.mark.slow
 def test_torchrun_two_processes_modality(synthetic_data, tmp_path):
     # four domains and 2 windows per process: every step lacks a domain, whose encoders then get no gradient
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", os.path.join(ROOT, "pasta_mtm.py"),
-           "--data-dir", str(synthetic_data), *TINY, "--batch-size", "4", "--epochs", "0.05"]
-    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        os.path.join(ROOT, "pasta_mtm.py"),
+        "--data-dir",
+        str(synthetic_data),
+        *TINY,
+        "--batch-size",
+        "4",
+        "--epochs",
+        "0.05",
+    ]
+    proc = subprocess.run(
+        cmd,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert json.load(open(run_dir / "config.json"))["world_size"] == 2

@@ -19,7 +19,20 @@ import pasta_csmart
 from conftest import ROOT, run_script, start_script, write_synthetic_dataset
 
 SCRIPTS = ["pasta_cgpt.py", "pasta_cbert.py", "pasta_cmtm.py", "pasta_csmart.py"]
-TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2"]
+TINY = [
+    "--n-layer",
+    "1",
+    "--n-head",
+    "2",
+    "--n-embd",
+    "32",
+    "--batch-size",
+    "16",
+    "--eval-interval",
+    "5",
+    "--eval-batches",
+    "2",
+]
 
 
 def windows(domain="hopper", n=512, seed=0, lengths=(60, 60, 60)):
@@ -75,7 +88,9 @@ def test_cmtm_tail_follows_mtms_cut():
     length, pos = batch["length"], torch.arange(batch["tokens"].shape[1])
     n = []
     for seed in range(16):
-        inputs, masked = pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(max_mask_ratio=0.0), torch.Generator().manual_seed(seed))
+        inputs, masked = pasta_cmtm.mtm_masks(
+            batch, tok, pasta_cmtm.Args(max_mask_ratio=0.0), torch.Generator().manual_seed(seed)
+        )
         count = masked.sum(1)
         assert torch.equal(masked, (pos >= (length - count)[:, None]) & (pos < length[:, None]))  # a suffix of real tokens
         assert (count <= torch.minimum(K + L, length - 1)).all()
@@ -86,8 +101,14 @@ def test_cmtm_tail_follows_mtms_cut():
     assert abs(((n >= 1) & (n <= K)).float().mean() - (0.2 / G).mean()) < 0.01  # cut inside s_t: its state was drawn
     assert (n == (K + L)).any() and ((n > K) & (n < K + L)).any()  # cuts inside a_{t-1} too
     # with the random masking on as well, the last state is visible in about 0.8 / steps x (1 - E[ratio]) of the windows
-    last = torch.stack([pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(s))[1][torch.arange(len(length)), length - 1]
-                        for s in range(16)])
+    last = torch.stack(
+        [
+            pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(s))[1][
+                torch.arange(len(length)), length - 1
+            ]
+            for s in range(16)
+        ]
+    )
     assert abs((~last).float().mean() - 0.7 * (0.8 / G).float().mean()) < 0.015 and (~last).any()
 
 
@@ -95,12 +116,18 @@ def test_cmtm_loss_covers_every_token_in_training_and_masked_tokens_in_validatio
     batch, tok = mixed_windows(64)
     model = common.Transformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32))
     real = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
-    (_, targets, _, _), = pasta_cmtm.objective(model.train(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
+    ((_, targets, _, _),) = pasta_cmtm.objective(
+        model.train(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0)
+    )
     assert len(targets) == real.sum()
-    (_, targets, _, _), = pasta_cmtm.objective(model.eval(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
+    ((_, targets, _, _),) = pasta_cmtm.objective(
+        model.eval(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0)
+    )
     _, masked = pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
     assert len(targets) == masked.sum() < real.sum()
-    (_, targets, _, _), = pasta_cmtm.objective(model.train(), batch, 0.0, tok, pasta_cmtm.Args(loss="masked"), torch.Generator().manual_seed(0))
+    ((_, targets, _, _),) = pasta_cmtm.objective(
+        model.train(), batch, 0.0, tok, pasta_cmtm.Args(loss="masked"), torch.Generator().manual_seed(0)
+    )
     assert len(targets) == masked.sum()
 
 
@@ -127,7 +154,9 @@ def test_csmart_curriculum_monotone_and_bounded():
     previous = None
     for p in np.linspace(0, 1, 101):
         k, k_obs = pasta_csmart.curriculum(float(p), groups)
-        assert (k >= 1).all() and (k <= groups).all() and (k_obs >= 1).all() and (k_obs <= torch.clamp(groups // 2, min=1)).all()
+        assert (
+            (k >= 1).all() and (k <= groups).all() and (k_obs >= 1).all() and (k_obs <= torch.clamp(groups // 2, min=1)).all()
+        )
         if previous is not None:
             assert (k >= previous[0]).all() and (k_obs >= previous[1]).all()
         previous = (k, k_obs)
@@ -154,15 +183,17 @@ def test_csmart_masks():
         k, k_obs = pasta_csmart.curriculum(progress, G)
         for b in range(256):
             steps_with_action = set(group[b][kinds[b] == common.KIND_ACTION].tolist())
-            assert len(set(group[b][hp[b]].tolist())) == min(int(k[b]), len(steps_with_action))  # every row with an action has a target
+            assert len(set(group[b][hp[b]].tolist())) == min(
+                int(k[b]), len(steps_with_action)
+            )  # every row with an action has a target
             states = set(group[b][hm[b] & (kinds[b] == common.KIND_STATE)].tolist())
             assert len(states) == min(int(k_obs[b]), max(0, int(G[b]) - 2)) and not states & {0, int(G[b]) - 1}
     # the component that has to be masked is a random one, not the first: every component of s_t is masked equally often
     (fm, _), (im, _), _ = pasta_csmart.smart_masks(batch, 0.0, tok, torch.Generator().manual_seed(4))
     hopper = (batch["tokens"][:, 0] == tok.env_token("hopper")) & (length == 128)
-    freq = fm[hopper][:, 128 - 11:].float().mean(0)  # (11,): s_t^0 .. s_t^10
+    freq = fm[hopper][:, 128 - 11 :].float().mean(0)  # (11,): s_t^0 .. s_t^10
     assert freq.max() - freq.min() < 0.15 and 0.45 < freq.mean() < 0.65
-    freq = im[hopper][:, 128 - 14: 128 - 11].float().mean(0)  # a_{t-1}^0 .. a_{t-1}^2
+    freq = im[hopper][:, 128 - 14 : 128 - 11].float().mean(0)  # a_{t-1}^0 .. a_{t-1}^2
     assert freq.max() - freq.min() < 0.15
 
 
@@ -186,10 +217,12 @@ def test_cgpt_loss_at_t_ignores_later_tokens():
     batch, tok = windows("walker2d", 8, lengths=(200,))
     t = 50
     changed = dict(batch, tokens=batch["tokens"].clone())
-    changed["tokens"][:, t + 1 :] = torch.where(batch["valid"][:, t + 1 :], torch.randint(0, 1024, (8, 128 - t - 1)), tok.pad_token)
+    changed["tokens"][:, t + 1 :] = torch.where(
+        batch["valid"][:, t + 1 :], torch.randint(0, 1024, (8, 128 - t - 1)), tok.pad_token
+    )
     with torch.no_grad():
-        (a, ta, _, _), = pasta_cgpt.objective(model, batch, 0.0, tok, pasta_cgpt.Args(), None)
-        (b, tb, _, _), = pasta_cgpt.objective(model, changed, 0.0, tok, pasta_cgpt.Args(), None)
+        ((a, ta, _, _),) = pasta_cgpt.objective(model, batch, 0.0, tok, pasta_cgpt.Args(), None)
+        ((b, tb, _, _),) = pasta_cgpt.objective(model, changed, 0.0, tok, pasta_cgpt.Args(), None)
     # one prediction per output position j < T - 1 (row-major); the output at j sees tokens 0..j only
     is_target = (batch["kinds"][:, 1:] == common.KIND_STATE) | (batch["kinds"][:, 1:] == common.KIND_ACTION)
     early = torch.zeros_like(is_target)
@@ -209,7 +242,7 @@ def test_tiny_run_writes_a_loadable_checkpoint(script, synthetic_data, tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert ckpt["objective"] == script[len("pasta_"):-3].replace("c", "c-", 1) and ckpt["tokenization"] == "component"
+    assert ckpt["objective"] == script[len("pasta_") : -3].replace("c", "c-", 1) and ckpt["tokenization"] == "component"
     assert set(ckpt["domains"]) == set(common.DOMAINS) and ckpt["step"] > 0
     assert set(ckpt["val_episodes"]) == set(common.DOMAINS) and all(len(v) >= 1 for v in ckpt["val_episodes"].values())
     model = common.Transformer(common.TransformerConfig(**ckpt["model_config"]))
@@ -223,8 +256,20 @@ def test_tiny_run_writes_a_loadable_checkpoint(script, synthetic_data, tmp_path)
 
 @pytest.mark.slow
 def test_kept_checkpoints_and_a_budget_in_steps(synthetic_data, tmp_path):
-    proc = run_script("pasta_cgpt.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--steps", "25", "--save-interval", "10",
-                      "--keep-checkpoints", cwd=tmp_path)
+    proc = run_script(
+        "pasta_cgpt.py",
+        "--domains",
+        "hopper",
+        "--data-dir",
+        str(synthetic_data),
+        *TINY,
+        "--steps",
+        "25",
+        "--save-interval",
+        "10",
+        "--keep-checkpoints",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert json.load(open(run_dir / "config.json"))["total_steps"] == 25  # --steps overrides --epochs (1 by default)
@@ -235,12 +280,25 @@ def test_kept_checkpoints_and_a_budget_in_steps(synthetic_data, tmp_path):
 
 @pytest.mark.slow
 def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
-    proc = run_script("pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "2", cwd=tmp_path)
+    proc = run_script(
+        "pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "2", cwd=tmp_path
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     first = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    proc = run_script("pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "4",
-                      "--resume", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
+    proc = run_script(
+        "pasta_cbert.py",
+        "--domains",
+        "hopper",
+        "--data-dir",
+        str(synthetic_data),
+        *TINY,
+        "--epochs",
+        "4",
+        "--resume",
+        str(run_dir / "checkpoint.pt"),
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     second = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     steps = [json.loads(line)["step"] for line in open(run_dir / "metrics.jsonl")]
@@ -252,8 +310,20 @@ def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
 @pytest.mark.slow
 def test_an_empty_loss_term_is_skipped(synthetic_data, tmp_path):
     # two windows, one term each: the hindsight-control term has no target in any batch (it was NaN)
-    proc = run_script("pasta_csmart.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--batch-size", "2",
-                      "--no-every-term", "--epochs", "0.02", cwd=tmp_path)
+    proc = run_script(
+        "pasta_csmart.py",
+        "--domains",
+        "hopper",
+        "--data-dir",
+        str(synthetic_data),
+        *TINY,
+        "--batch-size",
+        "2",
+        "--no-every-term",
+        "--epochs",
+        "0.02",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert all(np.isfinite(json.loads(line)["train/loss"]) for line in open(run_dir / "metrics.jsonl"))
@@ -266,10 +336,14 @@ def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path)
     whole = tmp_path / "whole"
     whole.mkdir()
     assert run_script("pasta_cbert.py", *argv, cwd=whole).returncode == 0
-    for attempt in range(3):  # on a loaded machine the run (about 2 s after its first metrics) can end before the Ctrl-C lands: try again
+    for attempt in range(
+        3
+    ):  # on a loaded machine the run (about 2 s after its first metrics) can end before the Ctrl-C lands: try again
         cut = tmp_path / f"cut{attempt}"
         cut.mkdir()
-        proc = start_script("pasta_cbert.py", *argv, cwd=cut)  # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
+        proc = start_script(
+            "pasta_cbert.py", *argv, cwd=cut
+        )  # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
         deadline = time.time() + 300
         while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
             time.sleep(0.01)
@@ -291,10 +365,33 @@ def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path)
 
 @pytest.mark.slow
 def test_torchrun_two_processes(synthetic_data, tmp_path):
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", os.path.join(ROOT, "pasta_cbert.py"),
-           "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "1"]
-    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"))
-    errors = "\n".join(line for line in proc.stderr.splitlines() if not line.startswith("wandb:"))  # rank 0's wandb summary would crowd out a rank's error
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        os.path.join(ROOT, "pasta_cbert.py"),
+        "--domains",
+        "hopper,ant",
+        "--data-dir",
+        str(synthetic_data),
+        *TINY,
+        "--epochs",
+        "1",
+    ]
+    proc = subprocess.run(
+        cmd,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"),
+    )
+    errors = "\n".join(
+        line for line in proc.stderr.splitlines() if not line.startswith("wandb:")
+    )  # rank 0's wandb summary would crowd out a rank's error
     assert proc.returncode == 0, errors[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()  # rank 0 alone writes
     config = json.load(open(run_dir / "config.json"))
@@ -319,14 +416,17 @@ def bad_data(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case, message", [
-    ("unknown", "unknown domain"),
-    ("missing", "not found; write it with"),
-    ("corrupt", "cannot read dataset"),
-    ("dims", "do not match hopper (11 / 3)"),
-    ("nan", "observations: 1 of"),
-    ("resume", "is incompatible with this run"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("unknown", "unknown domain"),
+        ("missing", "not found; write it with"),
+        ("corrupt", "cannot read dataset"),
+        ("dims", "do not match hopper (11 / 3)"),
+        ("nan", "observations: 1 of"),
+        ("resume", "is incompatible with this run"),
+    ],
+)
 def test_bad_input_is_one_clear_line(case, message, bad_data, synthetic_data, tmp_path):
     argv = ["--domains", "hopper", "--data-dir", str(bad_data / case)]
     if case == "unknown":
@@ -334,7 +434,9 @@ def test_bad_input_is_one_clear_line(case, message, bad_data, synthetic_data, tm
     if case == "missing":
         argv = ["--domains", "hopper", "--data-dir", str(tmp_path)]
     if case == "resume":  # a C-BERT checkpoint given to C-GPT
-        proc = run_script("pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.2", cwd=tmp_path)
+        proc = run_script(
+            "pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.2", cwd=tmp_path
+        )
         assert proc.returncode == 0, proc.stderr[-3000:]
         (run_dir,) = (tmp_path / "runs").iterdir()
         argv = ["--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--resume", str(run_dir / "checkpoint.pt")]

@@ -17,7 +17,10 @@ def fake_run(runs, folder, cmd, **files):
     """A run folder as the step's command would have made it: its config (the command's Args) and the given files."""
     d = runs / folder
     d.mkdir(parents=True)
-    config = {"args": study.command_args(cmd), "command": " ".join(os.path.basename(c) if i == 0 else c for i, c in enumerate(cmd[1:]))}
+    config = {
+        "args": study.command_args(cmd),
+        "command": " ".join(os.path.basename(c) if i == 0 else c for i, c in enumerate(cmd[1:])),
+    }
     for name, content in {"config.json": json.dumps(config | files.pop("config", {})), **files}.items():
         (d / name).write_text(content) if isinstance(content, str) else (d / name).write_bytes(content)
     return d
@@ -25,7 +28,13 @@ def fake_run(runs, folder, cmd, **files):
 
 def fake_pretrain(runs, cmd, step, total, stamp=123):
     exp = cmd[cmd.index("--exp-name") + 1]
-    return fake_run(runs, f"all__{exp}__1__{stamp}", cmd, config={"total_steps": total}, **{"checkpoint.pt": b"x", "metrics.jsonl": json.dumps({"step": step}) + "\n"})
+    return fake_run(
+        runs,
+        f"all__{exp}__1__{stamp}",
+        cmd,
+        config={"total_steps": total},
+        **{"checkpoint.pt": b"x", "metrics.jsonl": json.dumps({"step": step}) + "\n"},
+    )
 
 
 def commands(args):
@@ -35,8 +44,12 @@ def commands(args):
 @pytest.mark.slow
 def test_dry_run_lists_and_skips(tmp_path):
     runs = tmp_path / "runs"
-    args = study.Args(runs_dir=str(runs), domains="hopper", objectives="all",
-                      tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls")
+    args = study.Args(
+        runs_dir=str(runs),
+        domains="hopper",
+        objectives="all",
+        tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls",
+    )
     steps = study.plan(args)
     names = [st.name for st in steps]
     # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 4 and 8 epochs (16, the largest the curve runs
@@ -49,23 +62,47 @@ def test_dry_run_lists_and_skips(tmp_path):
     # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned; BC of
     # C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM full, the raw MLP at its budget and at the transformers'; the MLP's
     # TD3-BC; the two budget checks; the MLP at 2 and 3 x 256; the sensor protocol (mean for the 8 saved BC policies, MASK for the 5 component-level ones); the report
-    assert len(default) == 5 + 5 + 7 + 1 + 1 + 2 + 2 + 2 + 13 + 1 and "downstream_bc hopper: c-gpt (all, full)" in default and "downstream_bc hopper: random" not in default
+    assert (
+        len(default) == 5 + 5 + 7 + 1 + 1 + 2 + 2 + 2 + 13 + 1
+        and "downstream_bc hopper: c-gpt (all, full)" in default
+        and "downstream_bc hopper: random" not in default
+    )
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
-    assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")  # every step writes where the study looks
+    assert all(
+        st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report"
+    )  # every step writes where the study looks
     cmds = {st.name: st.command for st in steps}
-    assert flag(cmds["pretrain c-bert budget 4 epochs"], "--epochs") == "4" and flag(cmds["pretrain c-bert on all"], "--epochs") == "16"
+    assert (
+        flag(cmds["pretrain c-bert budget 4 epochs"], "--epochs") == "4"
+        and flag(cmds["pretrain c-bert on all"], "--epochs") == "16"
+    )
     curve_bc = cmds["downstream_bc hopper budget 8 epochs: c-bert (all, full)"]
     assert curve_bc[curve_bc.index("--seeds") + 1] == "1" and "<study-c-bert-multi-e8 checkpoint>" in curve_bc
     budget = {st.name: (st.command, st.needs) for st in steps if "budget step" in st.name or st.name.endswith(" budget")}
-    assert budget["pretrain c-bert budget"][0][-7:] == ["--steps", "2500", "--save-interval", "500", "--keep-checkpoints", "--eval-interval", "100"]
-    assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)]
+    assert budget["pretrain c-bert budget"][0][-7:] == [
+        "--steps",
+        "2500",
+        "--save-interval",
+        "500",
+        "--keep-checkpoints",
+        "--eval-interval",
+        "100",
+    ]
+    assert [n for n in budget if n.startswith("zero-shot c-gpt")] == [
+        f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)
+    ]
     assert all(needs == ["pretrain c-gpt budget"] for n, (_, needs) in budget.items() if n.startswith("zero-shot c-gpt"))
     assert all(st.state == "todo" for st in steps[:-1])
     assert {st.stage for st in steps} == {"pretrain", "zeroshot", "downstream", "report"} and steps[0].stage == "pretrain"
     done = fake_pretrain(runs, cmds["pretrain c-bert on all"], 10, 10, stamp=100)
     partial = fake_pretrain(runs, cmds["pretrain c-gpt on all"], 4, 10, stamp=101)
     cmds = commands(args)  # C-BERT's checkpoint is known now
-    fake_run(runs, "hopper__any-name__c-bert-full__1__124", cmds["downstream_bc hopper: c-bert (all, full)"], **{"scores.json": "{}"})  # its name says nothing
+    fake_run(
+        runs,
+        "hopper__any-name__c-bert-full__1__124",
+        cmds["downstream_bc hopper: c-bert (all, full)"],
+        **{"scores.json": "{}"},
+    )  # its name says nothing
     steps = {st.name: (st.command, st.state) for st in study.plan(args)}
     assert steps["pretrain c-bert on all"][1] == "done"
     cmd, state = steps["pretrain c-gpt on all"]
@@ -73,7 +110,9 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: c-bert (all, full)"][1] == "done"
     assert str(done / "checkpoint.pt") in steps["downstream_bc hopper: c-bert (all, probe)"][0]
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
-    started = fake_run(runs, "hopper__study-bc-mlp__mlp__1__125", cmds["downstream_bc hopper: mlp"])  # started and did not finish: resumed
+    started = fake_run(
+        runs, "hopper__study-bc-mlp__mlp__1__125", cmds["downstream_bc hopper: mlp"]
+    )  # started and did not finish: resumed
     cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(started)]
     mlp = cmds["downstream_bc hopper: mlp"]
@@ -84,43 +123,99 @@ def test_dry_run_lists_and_skips(tmp_path):
     (started / "config.json").unlink()
     step = next(st for st in study.plan(args) if st.name == "downstream_bc hopper: mlp")
     assert step.state == "todo" and "--resume" not in step.command and step.run is None
-    assert step.note == "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there, 20000 in the plan); a new run is planned"
-    sensor = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}  # the saved policies, under other sensor values
-    assert sensor["sensor mean hopper: c-bert (all, full)"].state == "blocked" and "not in this checkout" in sensor["sensor mean hopper: c-bert (all, full)"].note
-    assert "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor  # no MASK token per sensor there
-    again = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True))}  # a new run for its policies
+    assert (
+        step.note
+        == "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there, 20000 in the plan); a new run is planned"
+    )
+    sensor = {
+        st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))
+    }  # the saved policies, under other sensor values
+    assert (
+        sensor["sensor mean hopper: c-bert (all, full)"].state == "blocked"
+        and "not in this checkout" in sensor["sensor mean hopper: c-bert (all, full)"].note
+    )
+    assert (
+        "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor
+    )  # no MASK token per sensor there
+    again = {
+        st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True))
+    }  # a new run for its policies
     bc = again["downstream_bc hopper: c-bert (all, full)"]
-    assert sensor["downstream_bc hopper: c-bert (all, full)"].state == "done" and bc.state == "todo" and bc.run is None and "--resume" not in bc.command
-    assert again["sensor mean hopper: c-bert (all, full)"].state == again["sensor mask hopper: c-bert (all, full)"].state == "todo"
-    assert again["sensor mean hopper: c-bert (all, full)"].needs == [bc.name] and "--rerun-for-policies" in sensor["sensor mean hopper: c-bert (all, full)"].note
+    assert (
+        sensor["downstream_bc hopper: c-bert (all, full)"].state == "done"
+        and bc.state == "todo"
+        and bc.run is None
+        and "--resume" not in bc.command
+    )
+    assert (
+        again["sensor mean hopper: c-bert (all, full)"].state
+        == again["sensor mask hopper: c-bert (all, full)"].state
+        == "todo"
+    )
+    assert (
+        again["sensor mean hopper: c-bert (all, full)"].needs == [bc.name]
+        and "--rerun-for-policies" in sensor["sensor mean hopper: c-bert (all, full)"].note
+    )
     full = next(r for r in runs.iterdir() if r.name.startswith("hopper__any-name"))
     (full / "policy_seed1.pt").write_bytes(b"x")  # one seed's policy of three: --load-model would refuse, so still blocked
-    assert {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"].state == "blocked"
+    assert {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}[
+        "sensor mask hopper: c-bert (all, full)"
+    ].state == "blocked"
     for k in (2, 3):
         (full / f"policy_seed{k}.pt").write_bytes(b"x")
-    step = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}["sensor mask hopper: c-bert (all, full)"]
-    assert step.state == "todo" and step.command[-5:] == ["--load-model", str(full), "--sensor-value", "mask", "--no-dynamics-change"]
+    step = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}[
+        "sensor mask hopper: c-bert (all, full)"
+    ]
+    assert step.state == "todo" and step.command[-5:] == [
+        "--load-model",
+        str(full),
+        "--sensor-value",
+        "mask",
+        "--no-dynamics-change",
+    ]
     here = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}
-    evaluated = [fake_run(runs, f"hopper__study-sensor-{v}-x__c-bert-full__1__{130 + i}", here[f"sensor {v} hopper: c-bert (all, full)"].command,
-                          **{"scores.json": "{}"}) for i, v in enumerate(("mean", "mask"))]  # both evaluated while the policies were here
+    evaluated = [
+        fake_run(
+            runs,
+            f"hopper__study-sensor-{v}-x__c-bert-full__1__{130 + i}",
+            here[f"sensor {v} hopper: c-bert (all, full)"].command,
+            **{"scores.json": "{}"},
+        )
+        for i, v in enumerate(("mean", "mask"))
+    ]  # both evaluated while the policies were here
     for k in (1, 2, 3):
         (full / f"policy_seed{k}.pt").unlink()  # then gone (weights are not committed): the finished evaluations still count
-    for rerun in (False, True):  # and --rerun-for-policies leaves the BC step alone, since no evaluation of it waits for its policies
+    for rerun in (
+        False,
+        True,
+    ):  # and --rerun-for-policies leaves the BC step alone, since no evaluation of it waits for its policies
         gone = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=rerun))}
         assert [gone[f"sensor {v} hopper: c-bert (all, full)"].run for v in ("mean", "mask")] == [str(e) for e in evaluated]
         assert {gone[f"sensor {v} hopper: c-bert (all, full)"].state for v in ("mean", "mask")} == {"done"}
         assert gone["downstream_bc hopper: c-bert (all, full)"].state == "done"
-    (evaluated[1] / "scores.json").unlink()  # MASK's evaluation cut off: it waits for the policies again, and a rerun trains them again
+    (
+        evaluated[1] / "scores.json"
+    ).unlink()  # MASK's evaluation cut off: it waits for the policies again, and a rerun trains them again
     gone = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))}
-    assert gone["sensor mean hopper: c-bert (all, full)"].state == "done" and gone["sensor mask hopper: c-bert (all, full)"].state == "blocked"
+    assert (
+        gone["sensor mean hopper: c-bert (all, full)"].state == "done"
+        and gone["sensor mask hopper: c-bert (all, full)"].state == "blocked"
+    )
     again = {st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True))}
-    assert again["downstream_bc hopper: c-bert (all, full)"].state == "todo" and again["sensor mask hopper: c-bert (all, full)"].state == "todo"
+    assert (
+        again["downstream_bc hopper: c-bert (all, full)"].state == "todo"
+        and again["sensor mask hopper: c-bert (all, full)"].state == "todo"
+    )
     for e in evaluated:
         shutil.rmtree(e)
     last = cmds["downstream_bc hopper: c-bert (all, last-layer)"]
-    fake_run(runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"})  # one seed of three done
+    fake_run(
+        runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"}
+    )  # one seed of three done
     budget_run = fake_pretrain(runs, cmds["pretrain c-bert budget"], 2500, 2500, stamp=128)
-    assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"  # planned before the run existed
+    assert (
+        steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"
+    )  # planned before the run existed
     assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -128,44 +223,76 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
     assert "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there" in proc.stdout
     assert "--run-dirs <2 run folders: the steps done>" in proc.stdout
-    gpus = run_script("study.py", "--runs-dir", str(runs), "--dry-run", "--launcher", "submitit", "--pretrain.gpus", "4", cwd=tmp_path)
+    gpus = run_script(
+        "study.py", "--runs-dir", str(runs), "--dry-run", "--launcher", "submitit", "--pretrain.gpus", "4", cwd=tmp_path
+    )
     assert gpus.returncode == 0, gpus.stderr
     import re
 
-    torchrun = re.findall(r"-m torch.distributed.run --standalone --nproc_per_node=4 \S*(pasta_\w+.py) --domains all", gpus.stdout)
-    assert torchrun == ["pasta_cgpt.py", "pasta_mtm.py", "pasta_cbert.py", "pasta_cbert.py"]  # C-BERT's study budget is done; its curve's are not
+    torchrun = re.findall(
+        r"-m torch.distributed.run --standalone --nproc_per_node=4 \S*(pasta_\w+.py) --domains all", gpus.stdout
+    )
+    assert torchrun == [
+        "pasta_cgpt.py",
+        "pasta_mtm.py",
+        "pasta_cbert.py",
+        "pasta_cbert.py",
+    ]  # C-BERT's study budget is done; its curve's are not
     assert re.search(r"\n {10}\S*zeroshot_eval.py --checkpoint", gpus.stdout)  # a zero-shot job runs the script itself
 
 
 def test_a_step_run_again_for_its_policies_stays_done_on_its_finished_run_until_the_new_one_finishes(tmp_path):
     runs = tmp_path / "runs"
-    args, again = study.Args(runs_dir=str(runs), domains="hopper"), study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True)
+    args, again = (
+        study.Args(runs_dir=str(runs), domains="hopper"),
+        study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True),
+    )
     plan = lambda a: {st.name: st for st in study.plan(a)}  # noqa: E731
     cmd = plan(args)["downstream_bc hopper: mlp"].command
-    first = fake_run(runs, "hopper__study-bc-mlp__mlp__1__100", cmd, **{"scores.json": "{}"})  # finished, its policies not kept
+    first = fake_run(
+        runs, "hopper__study-bc-mlp__mlp__1__100", cmd, **{"scores.json": "{}"}
+    )  # finished, its policies not kept
     assert plan(again)["downstream_bc hopper: mlp"].state == "todo" and plan(again)["downstream_bc hopper: mlp"].run is None
-    newer = fake_run(runs, "hopper__study-bc-mlp__mlp__1__101", cmd, **{"seed1.json": "{}"})  # the run again, cut off after one seed
+    newer = fake_run(
+        runs, "hopper__study-bc-mlp__mlp__1__101", cmd, **{"seed1.json": "{}"}
+    )  # the run again, cut off after one seed
     steps = plan(args)  # the finished run still counts: the report reads it, its sensor evaluations wait for policies
     assert steps["downstream_bc hopper: mlp"].state == "done" and steps["downstream_bc hopper: mlp"].run == str(first)
-    assert "hopper__study-bc-mlp__mlp__1__101, a newer run of its command, is unfinished" in steps["downstream_bc hopper: mlp"].note
+    assert (
+        "hopper__study-bc-mlp__mlp__1__101, a newer run of its command, is unfinished"
+        in steps["downstream_bc hopper: mlp"].note
+    )
     assert str(first) in steps["report"].command and str(newer) not in steps["report"].command
     assert steps["sensor mean hopper: mlp"].state == "blocked"
     steps = plan(again)  # and --rerun-for-policies resumes the run again, not a third one
-    assert steps["downstream_bc hopper: mlp"].state == "partial" and steps["downstream_bc hopper: mlp"].command[-2:] == ["--resume", str(newer)]
-    assert steps["sensor mean hopper: mlp"].state == "todo" and steps["sensor mean hopper: mlp"].needs == ["downstream_bc hopper: mlp"]
+    assert steps["downstream_bc hopper: mlp"].state == "partial" and steps["downstream_bc hopper: mlp"].command[-2:] == [
+        "--resume",
+        str(newer),
+    ]
+    assert steps["sensor mean hopper: mlp"].state == "todo" and steps["sensor mean hopper: mlp"].needs == [
+        "downstream_bc hopper: mlp"
+    ]
     (newer / "scores.json").write_text("{}")
     for k in range(1, 21):
         (newer / f"policy_seed{k}.pt").write_bytes(b"x")
     steps = plan(args)  # finished with its policies: the step is the new run's, and its evaluations read them
     assert steps["downstream_bc hopper: mlp"].run == str(newer) and steps["downstream_bc hopper: mlp"].note == ""
-    assert steps["sensor mean hopper: mlp"].state == "todo" and steps["sensor mean hopper: mlp"].command[-5:-3] == ["--load-model", str(newer)]
+    assert steps["sensor mean hopper: mlp"].state == "todo" and steps["sensor mean hopper: mlp"].command[-5:-3] == [
+        "--load-model",
+        str(newer),
+    ]
 
 
 def test_other_scales_count_none_of_the_demo_runs_and_write_elsewhere(tmp_path):
     demo = study.Args(runs_dir=str(tmp_path / "study_runs"), domains="hopper")
     cmds = commands(demo)
     fake_pretrain(tmp_path / "study_runs", cmds["pretrain c-bert on all"], 10, 10)
-    fake_run(tmp_path / "study_runs", "hopper__study-bc-mlp__mlp__1__124", cmds["downstream_bc hopper: mlp"], **{"scores.json": "{}"})
+    fake_run(
+        tmp_path / "study_runs",
+        "hopper__study-bc-mlp__mlp__1__124",
+        cmds["downstream_bc hopper: mlp"],
+        **{"scores.json": "{}"},
+    )
     assert {st.name: st.state for st in study.plan(demo)}["downstream_bc hopper: mlp"] == "done"
     for scale in ("paper", "smoke"):
         # pointed at the demo's runs, the other scales' steps find them made differently
@@ -178,13 +305,38 @@ def test_other_scales_count_none_of_the_demo_runs_and_write_elsewhere(tmp_path):
 
 
 def test_commands_and_recorded_configs_compare_as_values():
-    cmd = ["python", "downstream_bc.py", "--num-steps", "6000", "--adam-betas", "0.9", "0.95", "--no-sensor-failure", "--save-model",
-           "--checkpoint", "./study_runs/x/checkpoint.pt"]
+    cmd = [
+        "python",
+        "downstream_bc.py",
+        "--num-steps",
+        "6000",
+        "--adam-betas",
+        "0.9",
+        "0.95",
+        "--no-sensor-failure",
+        "--save-model",
+        "--checkpoint",
+        "./study_runs/x/checkpoint.pt",
+    ]
     want = study.command_args(cmd)
-    assert want["num_steps"] == "6000" and want["adam_betas"] == ["0.9", "0.95"] and want["sensor_failure"] is False and want["save_model"] is True
+    assert (
+        want["num_steps"] == "6000"
+        and want["adam_betas"] == ["0.9", "0.95"]
+        and want["sensor_failure"] is False
+        and want["save_model"] is True
+    )
     assert want["learning_rate"] == 3e-4  # a flag not given: the script's default
-    assert study.same("6000", 6000) and study.same(["0.9", "0.95"], [0.9, 0.95]) and study.same("./study_runs/x/checkpoint.pt", "study_runs/x/checkpoint.pt")
-    assert not study.same("6000", 3000) and not study.same(False, True) and not study.same("full", "probe") and not study.same(None, "x")
+    assert (
+        study.same("6000", 6000)
+        and study.same(["0.9", "0.95"], [0.9, 0.95])
+        and study.same("./study_runs/x/checkpoint.pt", "study_runs/x/checkpoint.pt")
+    )
+    assert (
+        not study.same("6000", 3000)
+        and not study.same(False, True)
+        and not study.same("full", "probe")
+        and not study.same(None, "x")
+    )
 
 
 def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, tmp_path):
@@ -198,32 +350,66 @@ def test_single_domain_pretraining_gets_the_multi_domain_steps(synthetic_data, t
             tokens[d] = f["observations"].size + f["actions"].size  # one token per component
     expected = 2.0 * sum(tokens.values()) / tokens["hopper"]
     assert abs(study.matched_epochs(str(synthetic_data), "hopper", 2.0) - expected) < 0.01
-    steps = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper",
-                                                         tasks="pretrain,single-domain"))}
+    steps = {
+        st.name: st.command
+        for st in study.plan(
+            study.Args(
+                runs_dir=str(tmp_path / "runs"), data_dir=str(synthetic_data), domains="hopper", tasks="pretrain,single-domain"
+            )
+        )
+    }
     single, multi = steps["pretrain c-bert on hopper"], steps["pretrain c-bert on all"]
-    assert multi[multi.index("--epochs") + 1] == "16" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(str(synthetic_data), "hopper", 16.0)
+    assert multi[multi.index("--epochs") + 1] == "16" and float(single[single.index("--epochs") + 1]) == study.matched_epochs(
+        str(synthetic_data), "hopper", 16.0
+    )
 
 
 def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
-    steps = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper",
-                                                                  tasks="pretrain,zeroshot,bc,td3bc,single-domain,controls"))}
+    steps = {
+        st.name: st.needs
+        for st in study.plan(
+            study.Args(
+                runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,zeroshot,bc,td3bc,single-domain,controls"
+            )
+        )
+    }
     assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
     assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
-    assert steps["downstream_bc hopper: random"] == ["pretrain c-bert on all"]  # the random-feature probe uses the architecture
+    assert steps["downstream_bc hopper: random"] == [
+        "pretrain c-bert on all"
+    ]  # the random-feature probe uses the architecture
     assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report"}
-    some = {st.name for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))}
+    some = {
+        st.name for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))
+    }
     assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
 
 
-SMOKE = ["--scale", "smoke", "--objectives", "c-gpt,mtm", "--tasks", "pretrain,zeroshot", "--domains", "hopper", "--poll-seconds", "0.5"]
+SMOKE = [
+    "--scale",
+    "smoke",
+    "--objectives",
+    "c-gpt,mtm",
+    "--tasks",
+    "pretrain,zeroshot",
+    "--domains",
+    "hopper",
+    "--poll-seconds",
+    "0.5",
+]
 # the smoke scale writes in study_runs_smoke/, not the scripts' own runs/: every step must write where the study looks
 
 
 def outputs(root):
     """The kinds of files a study wrote: run files by step kind, and the report."""
-    kinds = {(os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p)) for p in glob.glob(str(root / "study_runs_smoke" / "*" / "*"))
-             if os.path.basename(p) in ("checkpoint.pt", "config.json", "metrics.jsonl", "zeroshot.json")}
-    return kinds | {("report", os.path.basename(p)) for p in glob.glob(str(root / "report_smoke" / "*"))}  # the smoke scale's own report folder
+    kinds = {
+        (os.path.basename(os.path.dirname(p)).split("__")[1], os.path.basename(p))
+        for p in glob.glob(str(root / "study_runs_smoke" / "*" / "*"))
+        if os.path.basename(p) in ("checkpoint.pt", "config.json", "metrics.jsonl", "zeroshot.json")
+    }
+    return kinds | {
+        ("report", os.path.basename(p)) for p in glob.glob(str(root / "report_smoke" / "*"))
+    }  # the smoke scale's own report folder
 
 
 @pytest.mark.slow
@@ -232,8 +418,18 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(smoke_clone, synth
     (tmp_path / "submitit").mkdir()
     proc = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
     assert proc.returncode == 0 and "submitted 5 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
-    records = {r["name"]: r for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))}
-    needs = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "submitit" / "study_runs_smoke"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))}
+    records = {
+        r["name"]: r
+        for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))
+    }
+    needs = {
+        st.name: st.needs
+        for st in study.plan(
+            study.Args(
+                runs_dir=str(tmp_path / "submitit" / "study_runs_smoke"), objectives="c-gpt,mtm", tasks="pretrain,zeroshot"
+            )
+        )
+    }
     assert set(records) == set(needs) and all(r["returncode"] == 0 for r in records.values())
     for name, r in records.items():  # nothing started before the steps it needs had ended
         assert all(records[d]["end"] <= r["start"] for d in needs[name]), name
@@ -245,13 +441,25 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(smoke_clone, synth
     assert ("study-c-gpt-multi-e0.05", "checkpoint.pt") in outputs(local) and not (local / "runs").exists()
     # a second submission finds everything done and submits nothing
     again = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
-    assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[-2000:]
+    assert again.returncode == 0 and "submitted 0 jobs" in again.stdout and "every step is done" in again.stdout, again.stdout[
+        -2000:
+    ]
 
 
 @pytest.mark.slow
 def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data, tmp_path):
-    cmd = commands(study.Args(runs_dir="study_runs_smoke", data_dir=str(synthetic_data), scale="smoke", objectives="c-gpt,mtm", tasks="pretrain,zeroshot"))
-    fake_pretrain(tmp_path / "study_runs_smoke", cmd["pretrain c-gpt on all"], 4, 10)  # a partial pre-training whose checkpoint cannot be read
+    cmd = commands(
+        study.Args(
+            runs_dir="study_runs_smoke",
+            data_dir=str(synthetic_data),
+            scale="smoke",
+            objectives="c-gpt,mtm",
+            tasks="pretrain,zeroshot",
+        )
+    )
+    fake_pretrain(
+        tmp_path / "study_runs_smoke", cmd["pretrain c-gpt on all"], 4, 10
+    )  # a partial pre-training whose checkpoint cannot be read
     proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), "--launcher", "submitit", cwd=tmp_path)
     assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
@@ -270,15 +478,26 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     import sys
     import time
 
-    job = study_submitit.StepJob(study.Args(runs_dir=str(tmp_path / "runs")), "pretrain c-gpt on all", str(tmp_path), (study.plan, study.job_command, study.missing_output))
-    script = ("import time\ntry:\n    open('ready', 'w').close()\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
-              "    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n")
-    job._proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as StepJob starts it
+    job = study_submitit.StepJob(
+        study.Args(runs_dir=str(tmp_path / "runs")),
+        "pretrain c-gpt on all",
+        str(tmp_path),
+        (study.plan, study.job_command, study.missing_output),
+    )
+    script = (
+        "import time\ntry:\n    open('ready', 'w').close()\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
+        "    open('saved', 'w').write('checkpoint')\n    raise SystemExit(130)\n"
+    )
+    job._proc = subprocess.Popen(
+        [sys.executable, "-c", script], cwd=tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)
+    )  # as StepJob starts it
     deadline = time.time() + 60
     while not (tmp_path / "ready").exists() and time.time() < deadline:  # the child is in its sleep, however slow its start
         time.sleep(0.05)
     resubmission = job.checkpoint()
-    assert job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"  # it saved, as a pre-training does on Ctrl-C
+    assert (
+        job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"
+    )  # it saved, as a pre-training does on Ctrl-C
     again = resubmission.function
     assert isinstance(again, study_submitit.StepJob) and again.name == job.name and again._proc is None
     assert pickle.loads(pickle.dumps(job)).name == job.name  # the running process does not travel with the job
@@ -290,25 +509,59 @@ def flag(cmd, name):
 
 
 def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
-    demo = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls"))}
-    mlp, probe, full = demo["downstream_bc hopper: mlp"], demo["downstream_bc hopper: c-bert (all, probe)"], demo["downstream_bc hopper: c-bert (all, full)"]
-    assert flag(mlp, "--seeds") == "20" and flag(probe, "--num-steps") == "20000" and flag(full, "--num-steps") == str(study.BC_STEPS)
-    assert flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full  # all 16 settings
-    assert full[-len(study.BC_RECIPE) - 2:-2] == study.BC_RECIPE and "--lr-schedule" not in mlp  # one recipe for the transformers; the MLP keeps its own
+    demo = {
+        st.name: st.command
+        for st in study.plan(
+            study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls")
+        )
+    }
+    mlp, probe, full = (
+        demo["downstream_bc hopper: mlp"],
+        demo["downstream_bc hopper: c-bert (all, probe)"],
+        demo["downstream_bc hopper: c-bert (all, full)"],
+    )
+    assert (
+        flag(mlp, "--seeds") == "20"
+        and flag(probe, "--num-steps") == "20000"
+        and flag(full, "--num-steps") == str(study.BC_STEPS)
+    )
+    assert (
+        flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full
+    )  # all 16 settings
+    assert (
+        full[-len(study.BC_RECIPE) - 2 : -2] == study.BC_RECIPE and "--lr-schedule" not in mlp
+    )  # one recipe for the transformers; the MLP keeps its own
     assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "20000"  # the random-feature probe trains like a probe
-    assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo  # not at demo scale
-    paper = {st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))}
+    assert (
+        "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo
+    )  # not at demo scale
+    paper = {
+        st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))
+    }
     assert flag(paper["downstream_td3bc hopper: c-bert (all, full)"], "--num-steps") == "140000"
-    assert flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000" and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
+    assert (
+        flag(paper["downstream_bc hopper: mlp"], "--num-steps") == "80000"
+        and flag(paper["downstream_bc hopper: mlp"], "--seeds") == "5"
+    )
     # the downstream budget check: one seed at twice the study's BC steps, the standard task only, C-BERT full and no pre-training
     long_full = demo["downstream_bc hopper budget: c-bert (all, full)"]
     assert flag(long_full, "--num-steps") == str(2 * study.BC_STEPS) and flag(long_full, "--seeds") == "1"
     assert "--no-sensor-failure" in long_full and flag(demo["downstream_bc hopper budget: scratch"], "--baseline") == "scratch"
     assert not [n for n in demo if n.startswith("downstream_bc hopper budget: c-bert (all, probe")]
     assert flag(paper["downstream_bc hopper budget: c-bert (all, full)"], "--num-steps") == "160000"
-    assert not [st for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc")) if st.name.startswith("downstream_bc hopper budget")]
-    equal = demo["downstream_bc hopper: mlp at the transformers' budget"]  # the MLP's control: the transformers' steps and batch, its own recipe
-    assert (flag(equal, "--num-steps"), flag(equal, "--batch-size"), flag(equal, "--seeds")) == (str(study.BC_STEPS), "64", "3") and "--lr-schedule" not in equal
+    assert not [
+        st
+        for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc"))
+        if st.name.startswith("downstream_bc hopper budget")
+    ]
+    equal = demo[
+        "downstream_bc hopper: mlp at the transformers' budget"
+    ]  # the MLP's control: the transformers' steps and batch, its own recipe
+    assert (flag(equal, "--num-steps"), flag(equal, "--batch-size"), flag(equal, "--seeds")) == (
+        str(study.BC_STEPS),
+        "64",
+        "3",
+    ) and "--lr-schedule" not in equal
 
 
 def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_path):
@@ -316,9 +569,15 @@ def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_p
 
     def plan(args):  # the zero-shot step appears once the pre-training is done, as it does when another process finished it
         done = "pretrain" in ran
-        return [study.Step("pretrain", ["python", "pretrain"], "done" if done else "todo", [], "pretrain"),
-                *([study.Step("zero-shot", ["python", "zero-shot"], "done" if "zero-shot" in ran else "todo", [], "zeroshot")] if done else []),
-                study.Step("report", ["python", "report"], "always", [], "report")]
+        return [
+            study.Step("pretrain", ["python", "pretrain"], "done" if done else "todo", [], "pretrain"),
+            *(
+                [study.Step("zero-shot", ["python", "zero-shot"], "done" if "zero-shot" in ran else "todo", [], "zeroshot")]
+                if done
+                else []
+            ),
+            study.Step("report", ["python", "report"], "always", [], "report"),
+        ]
 
     monkeypatch.setattr(study, "plan", plan)
     monkeypatch.setattr(study.subprocess, "run", lambda cmd: ran.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
@@ -329,13 +588,17 @@ def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_p
 def test_the_local_launcher_waits_for_what_a_step_needs_and_runs_the_report_last(monkeypatch, tmp_path):
     ran = []
 
-    def plan(args):  # in plan order the transformer step comes first, but it needs the check; "stuck" needs a step that cannot run here
+    def plan(
+        args,
+    ):  # in plan order the transformer step comes first, but it needs the check; "stuck" needs a step that cannot run here
         state = lambda name: "done" if name in ran else "todo"  # noqa: E731
-        return [study.Step("mtm", ["python", "mtm"], state("mtm"), ["check"], "downstream"),
-                study.Step("gone", ["python", "gone"], "blocked", [], "downstream"),
-                study.Step("stuck", ["python", "stuck"], "todo", ["gone"], "downstream"),
-                study.Step("check", ["python", "check"], state("check"), [], "downstream"),
-                study.Step("report", ["python", "report"], "always", ["mtm", "stuck", "check"], "report")]
+        return [
+            study.Step("mtm", ["python", "mtm"], state("mtm"), ["check"], "downstream"),
+            study.Step("gone", ["python", "gone"], "blocked", [], "downstream"),
+            study.Step("stuck", ["python", "stuck"], "todo", ["gone"], "downstream"),
+            study.Step("check", ["python", "check"], state("check"), [], "downstream"),
+            study.Step("report", ["python", "report"], "always", ["mtm", "stuck", "check"], "report"),
+        ]
 
     monkeypatch.setattr(study, "plan", plan)
     monkeypatch.setattr(study.subprocess, "run", lambda cmd: ran.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
@@ -346,24 +609,43 @@ def test_the_local_launcher_waits_for_what_a_step_needs_and_runs_the_report_last
 def test_a_domains_checked_steps_need_the_budget_check_and_the_run_it_compares_with(tmp_path):
     """The check's verdict (issue 40) reads C-BERT full's seed 1 at the study's steps and the check's run at twice them: every step whose steps
     it decides waits for both, so no launcher trains them at a budget the check then changes."""
-    steps = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper,walker2d", tasks="pretrain,bc,bc-budget"))}
+    steps = {
+        st.name: st.needs
+        for st in study.plan(
+            study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper,walker2d", tasks="pretrain,bc,bc-budget")
+        )
+    }
     for d in ("hopper", "walker2d"):
         verdict = [f"downstream_bc {d} budget: c-bert (all, full)", f"downstream_bc {d}: c-bert (all, full)"]
         assert steps[f"downstream_bc {d}: mtm (all, full)"] == ["pretrain mtm on all", *verdict]
         assert steps[f"downstream_bc {d}: mlp at the transformers' budget"] == verdict
-        assert steps[f"downstream_bc {d}: c-bert (all, full)"] == ["pretrain c-bert on all"] and steps[f"downstream_bc {d}: mlp"] == []
-    assert steps["downstream_bc hopper: scratch"] == ["pretrain c-bert on all", "downstream_bc hopper budget: c-bert (all, full)",
-                                                      "downstream_bc hopper: c-bert (all, full)"]
+        assert (
+            steps[f"downstream_bc {d}: c-bert (all, full)"] == ["pretrain c-bert on all"]
+            and steps[f"downstream_bc {d}: mlp"] == []
+        )
+    assert steps["downstream_bc hopper: scratch"] == [
+        "pretrain c-bert on all",
+        "downstream_bc hopper budget: c-bert (all, full)",
+        "downstream_bc hopper: c-bert (all, full)",
+    ]
     assert steps["downstream_bc hopper: c-bert (all, probe)"] == ["pretrain c-bert on all"]  # the probe keeps its own steps
-    unchecked = {st.name: st.needs for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="walker2d", tasks="pretrain,bc"))}
-    assert unchecked["downstream_bc walker2d: mtm (all, full)"] == ["pretrain mtm on all"]  # no check planned: nothing to wait for
+    unchecked = {
+        st.name: st.needs
+        for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="walker2d", tasks="pretrain,bc"))
+    }
+    assert unchecked["downstream_bc walker2d: mtm (all, full)"] == [
+        "pretrain mtm on all"
+    ]  # no check planned: nothing to wait for
 
 
 def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkeypatch, tmp_path):
     calls = []
 
     def plan(args):  # the pre-training's command "succeeds" and writes nothing: the step stays todo
-        return [study.Step("pretrain x", ["python", "pretrain"], "todo", [], "pretrain"), study.Step("report", ["python", "report"], "always", ["pretrain x"], "report")]
+        return [
+            study.Step("pretrain x", ["python", "pretrain"], "todo", [], "pretrain"),
+            study.Step("report", ["python", "report"], "always", ["pretrain x"], "report"),
+        ]
 
     monkeypatch.setattr(study, "plan", plan)
     monkeypatch.setattr(study.subprocess, "run", lambda cmd: calls.append(cmd[1]) or study.subprocess.CompletedProcess(cmd, 0))
@@ -372,7 +654,11 @@ def test_a_step_that_succeeds_without_its_output_fails_once_with_one_line(monkey
         raise AssertionError("run_local went on")
     except SystemExit as e:
         message = str(e)
-    assert calls == ["pretrain"] and "succeeded but its output is not where the study looks" in message and str(tmp_path / "elsewhere") in message
+    assert (
+        calls == ["pretrain"]
+        and "succeeded but its output is not where the study looks" in message
+        and str(tmp_path / "elsewhere") in message
+    )
     assert "\n" not in message
 
 
@@ -385,15 +671,27 @@ def smoke_clone(synthetic_data, tmp_path_factory):
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     clone = tmp_path_factory.mktemp("smoke") / "clone"
-    shutil.copytree(root, clone, ignore=shutil.ignore_patterns(".git", ".venv*", "__pycache__", "wandb", "study_runs_*", "report_*", "runs"))
+    shutil.copytree(
+        root,
+        clone,
+        ignore=shutil.ignore_patterns(".git", ".venv*", "__pycache__", "wandb", "study_runs_*", "report_*", "runs"),
+    )
 
     def digest():
-        files = sorted(p for d in ("study_runs", "report") for p in glob.glob(str(clone / d / "**" / "*"), recursive=True) if os.path.isfile(p))
+        files = sorted(
+            p
+            for d in ("study_runs", "report")
+            for p in glob.glob(str(clone / d / "**" / "*"), recursive=True)
+            if os.path.isfile(p)
+        )
         return {os.path.relpath(p, clone): hashlib.sha256(open(p, "rb").read()).hexdigest() for p in files}
 
     before = digest()
-    dry_runs = {(scale, tuple(where)): run_script("study.py", "--scale", scale, "--dry-run", *where, cwd=clone)
-                for scale in ("paper", "smoke") for where in ([], ["--runs-dir", "study_runs"])}  # its own folder, or pointed at the demo's runs
+    dry_runs = {
+        (scale, tuple(where)): run_script("study.py", "--scale", scale, "--dry-run", *where, cwd=clone)
+        for scale in ("paper", "smoke")
+        for where in ([], ["--runs-dir", "study_runs"])
+    }  # its own folder, or pointed at the demo's runs
     proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), cwd=clone)
     return {"clone": clone, "before": before, "after": digest(), "dry_runs": dry_runs, "proc": proc}
 
@@ -405,10 +703,17 @@ def test_a_smoke_study_in_a_clone_with_the_demo_outputs_leaves_them_unchanged(sm
     assert any("checkpoint.pt" in p for p in smoke_clone["before"])  # the demo study's outputs are there
     for (scale, where), proc in smoke_clone["dry_runs"].items():  # asked before the smoke study ran: nothing is done
         assert proc.returncode == 0, proc.stderr[-2000:]
-        assert " steps, 0 done already" in proc.stdout and "\n[ 1/" in proc.stdout and " done    " not in proc.stdout, (scale, where, proc.stdout[:3000])
+        assert " steps, 0 done already" in proc.stdout and "\n[ 1/" in proc.stdout and " done    " not in proc.stdout, (
+            scale,
+            where,
+            proc.stdout[:3000],
+        )
     proc = smoke_clone["proc"]
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert glob.glob(str(clone / "study_runs_smoke" / "*__study-c-gpt-multi-e0.05__*" / "checkpoint.pt")) and (clone / "report_smoke" / "tables.md").exists()
+    assert (
+        glob.glob(str(clone / "study_runs_smoke" / "*__study-c-gpt-multi-e0.05__*" / "checkpoint.pt"))
+        and (clone / "report_smoke" / "tables.md").exists()
+    )
     assert smoke_clone["after"] == smoke_clone["before"]  # byte for byte
 
 
@@ -416,7 +721,9 @@ def test_the_launcher_does_not_import_the_study():
     import ast
 
     tree = ast.parse(open(study_submitit.__file__).read())
-    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names} | {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names} | {
+        n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+    }
     assert "study" not in imported  # study.py hands the launcher what it needs: the import runs one way
 
 
@@ -426,36 +733,66 @@ def test_the_curve_goes_on_to_32_epochs_and_its_first_flat_budget_is_the_studys(
     runs = tmp_path / "runs"
     args = study.Args(runs_dir=str(runs), domains="hopper", tasks="pretrain,pretrain-budget,bc")
     epochs = lambda name: flag(commands(args)[name], "--epochs")  # noqa: E731
-    assert epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16"  # nothing measured: the largest the curve runs
-    assert [n for n in commands(args) if n.startswith("pretrain c-bert budget")] == ["pretrain c-bert budget 4 epochs", "pretrain c-bert budget 8 epochs"]
+    assert (
+        epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16"
+    )  # nothing measured: the largest the curve runs
+    assert [n for n in commands(args) if n.startswith("pretrain c-bert budget")] == [
+        "pretrain c-bert budget 4 epochs",
+        "pretrain c-bert budget 8 epochs",
+    ]
 
     def pretrain(e, val, stamp):
         cmd = study.pretrain_command(study.with_folders(args), "c-bert", "all", e)
         metrics = json.dumps({"step": 100, "val/loss": val}) + "\n"
-        return fake_run(runs, f"all__study-c-bert-multi-e{e}__1__{stamp}", cmd, config={"total_steps": 100}, **{"checkpoint.pt": b"x", "metrics.jsonl": metrics})
+        return fake_run(
+            runs,
+            f"all__study-c-bert-multi-e{e}__1__{stamp}",
+            cmd,
+            config={"total_steps": 100},
+            **{"checkpoint.pt": b"x", "metrics.jsonl": metrics},
+        )
 
     def bc(e, run, held_out, seeds, stamp):  # a finished BC run on that checkpoint, the curve's one seed or the study's three
-        cmd = commands(args)[f"downstream_bc hopper budget {e} epochs: c-bert (all, full)" if seeds == 1 else "downstream_bc hopper: c-bert (all, full)"]
+        cmd = commands(args)[
+            f"downstream_bc hopper budget {e} epochs: c-bert (all, full)"
+            if seeds == 1
+            else "downstream_bc hopper: c-bert (all, full)"
+        ]
         cmd = cmd[: cmd.index("--checkpoint") + 1] + [str(run / "checkpoint.pt")] + cmd[cmd.index("--checkpoint") + 2 :]
-        scores = {"domain": "hopper", "scores": [{"seed": s, "task": "standard", "held_out_mse": held_out if s == 1 else 1.0} for s in range(1, seeds + 1)]}
+        scores = {
+            "domain": "hopper",
+            "scores": [
+                {"seed": s, "task": "standard", "held_out_mse": held_out if s == 1 else 1.0} for s in range(1, seeds + 1)
+            ],
+        }
         recorded = study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}  # as the script records it
-        fake_run(runs, f"hopper__x-e{e}__c-bert-full__1__{stamp}", cmd, **{"scores.json": json.dumps(scores | {"args": recorded})})
+        fake_run(
+            runs, f"hopper__x-e{e}__c-bert-full__1__{stamp}", cmd, **{"scores.json": json.dumps(scores | {"args": recorded})}
+        )
 
     bc(4, pretrain(4, 3.80, 1), 0.105, 3, 2)  # the 4-epoch point's BC: seed 1 of a study run (3 seeds)
     bc(8, pretrain(8, 3.50, 3), 0.095, 1, 4)
     assert epochs("pretrain c-bert on all") == "16" and study.curve_flat(args, 4, 8) is False
     steps = {st.name: st for st in study.plan(args)}
-    assert steps["downstream_bc hopper budget 4 epochs: c-bert (all, full)"].state == "done"  # recognised by what it ran: the study's run holds seed 1
+    assert (
+        steps["downstream_bc hopper budget 4 epochs: c-bert (all, full)"].state == "done"
+    )  # recognised by what it ran: the study's run holds seed 1
     sixteen = pretrain(16, 3.45, 5)  # -1.4%: CE alone cannot rule it flat; BC is not there, so the answer waits
     assert study.curve_flat(args, 8, 16) is None and "pretrain c-bert budget 32 epochs" not in commands(args)
     (sixteen / "metrics.jsonl").write_text(json.dumps({"step": 100, "val/loss": 3.40}) + "\n")  # -2.9%
     assert study.curve_flat(args, 8, 16) is False
-    assert epochs("pretrain c-bert on all") == epochs("pretrain c-gpt on all") == "32" and epochs("pretrain c-bert budget 16 epochs") == "16"
+    assert (
+        epochs("pretrain c-bert on all") == epochs("pretrain c-gpt on all") == "32"
+        and epochs("pretrain c-bert budget 16 epochs") == "16"
+    )
     assert "pretrain c-bert budget 32 epochs" not in commands(args)  # the study's own run is the curve's 32
     bc(16, sixteen, 0.094, 1, 6)
     bc(32, pretrain(32, 3.39, 7), 0.093, 3, 8)  # -0.3% CE, -1.1% BC: 16 is flat
     assert study.curve_flat(args, 16, 32) is True
-    assert epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16" and epochs("pretrain c-bert budget 32 epochs") == "32"
+    assert (
+        epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16"
+        and epochs("pretrain c-bert budget 32 epochs") == "32"
+    )
     assert study.plan(args)[[st.name for st in study.plan(args)].index("pretrain c-bert on all")].run == str(sixteen)
 
 
@@ -466,48 +803,101 @@ def test_a_domain_whose_budget_check_says_double_trains_its_transformers_twice_t
     args = study.Args(runs_dir=str(runs), domains="hopper,halfcheetah", tasks="pretrain,bc,bc-budget,sensor-protocol")
     first = commands(args)
     steps = lambda plan, name: flag(plan[name], "--num-steps")  # noqa: E731
-    assert steps(first, "downstream_bc halfcheetah: c-bert (all, full)") == str(study.BC_STEPS)  # nothing measured: the study's steps
+    assert steps(first, "downstream_bc halfcheetah: c-bert (all, full)") == str(
+        study.BC_STEPS
+    )  # nothing measured: the study's steps
 
     def seed1(name, held_out, stamp, finished):  # a run of that step whose seed 1 is measured
         cmd = first[name]
         record = {"scores": [{"seed": 1, "task": "standard", "held_out_mse": held_out}]}
-        files = {"scores.json": json.dumps(record | {"domain": "halfcheetah", "args": study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}})} \
-            if finished else {"seed1.json": json.dumps(record)}
-        return fake_run(runs, f"halfcheetah__x__c-bert-full__1__{stamp}", cmd, config={"args": study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}}, **files)
+        files = (
+            {
+                "scores.json": json.dumps(
+                    record
+                    | {"domain": "halfcheetah", "args": study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}}
+                )
+            }
+            if finished
+            else {"seed1.json": json.dumps(record)}
+        )
+        return fake_run(
+            runs,
+            f"halfcheetah__x__c-bert-full__1__{stamp}",
+            cmd,
+            config={"args": study.command_args(cmd) | {"num_steps": int(flag(cmd, "--num-steps"))}},
+            **files,
+        )
 
     seed1("downstream_bc halfcheetah: c-bert (all, full)", 0.100, 1, finished=False)  # seeds 2-3 not run: its seed 1 is enough
-    check = seed1("downstream_bc halfcheetah budget: c-bert (all, full)", 0.096, 2, finished=True)  # -4%: the study's steps stand
+    check = seed1(
+        "downstream_bc halfcheetah budget: c-bert (all, full)", 0.096, 2, finished=True
+    )  # -4%: the study's steps stand
     checkpoint = flag(first["downstream_bc halfcheetah: c-bert (all, full)"], "--checkpoint")
-    assert [study.bc_held_out(str(runs), checkpoint, "halfcheetah", n) for n in (study.BC_STEPS, 2 * study.BC_STEPS)] == [0.100, 0.096]  # both found
-    assert study.bc_held_out(str(runs), checkpoint, "hopper") is None and not study.bc_doubled(args, study.BUDGETS["demo"], "halfcheetah", checkpoint)
+    assert [study.bc_held_out(str(runs), checkpoint, "halfcheetah", n) for n in (study.BC_STEPS, 2 * study.BC_STEPS)] == [
+        0.100,
+        0.096,
+    ]  # both found
+    assert study.bc_held_out(str(runs), checkpoint, "hopper") is None and not study.bc_doubled(
+        args, study.BUDGETS["demo"], "halfcheetah", checkpoint
+    )
     assert steps(commands(args), "downstream_bc halfcheetah: c-bert (all, full)") == str(study.BC_STEPS)
     (check / "scores.json").write_text((check / "scores.json").read_text().replace("0.096", "0.094"))  # -6%: twice the steps
     plan = {st.name: st for st in study.plan(args)}
-    for name in ("downstream_bc halfcheetah: c-bert (all, full)", "downstream_bc halfcheetah: mtm (all, full)",
-                 "downstream_bc halfcheetah: mlp at the transformers' budget", "sensor mean halfcheetah: c-bert (all, full)"):
+    for name in (
+        "downstream_bc halfcheetah: c-bert (all, full)",
+        "downstream_bc halfcheetah: mtm (all, full)",
+        "downstream_bc halfcheetah: mlp at the transformers' budget",
+        "sensor mean halfcheetah: c-bert (all, full)",
+    ):
         assert flag(plan[name].command, "--num-steps") == str(2 * study.BC_STEPS), name
         assert flag(plan[name].command, "--val-interval") == str(study.BC_STEPS // 15), name
     assert plan["downstream_bc halfcheetah: c-bert (all, full)"].state == "todo"  # the 6000-step run is not this step's
-    assert flag(plan["downstream_bc halfcheetah: mlp"].command, "--num-steps") == "20000"  # the MLP at its own budget: unchanged
-    for name in ("downstream_bc hopper: c-bert (all, full)", "downstream_bc hopper: mlp at the transformers' budget", "downstream_bc hopper: scratch"):
+    assert (
+        flag(plan["downstream_bc halfcheetah: mlp"].command, "--num-steps") == "20000"
+    )  # the MLP at its own budget: unchanged
+    for name in (
+        "downstream_bc hopper: c-bert (all, full)",
+        "downstream_bc hopper: mlp at the transformers' budget",
+        "downstream_bc hopper: scratch",
+    ):
         assert flag(plan[name].command, "--num-steps") == str(study.BC_STEPS), name
 
 
 def test_every_domain_gets_hoppers_table1_steps(tmp_path):
     """Issue 40: halfcheetah, walker2d and ant run hopper's Table 1 policies with hopper's recipe; only --domain and the MLP's tuned depth differ."""
-    def strip(cmd):  # the command without the two flags that may differ
-        return [x for i, x in enumerate(cmd) if x not in ("--domain", "--mlp-layers") and cmd[i - 1] not in ("--domain", "--mlp-layers")]
 
-    plan = {st.name: st for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="all", tasks="pretrain,bc,td3bc"))}
-    kinds = ("downstream_bc {}: c-bert (all, full)", "downstream_bc {}: mtm (all, full)", "downstream_bc {}: mlp", "downstream_td3bc {}: mlp")
+    def strip(cmd):  # the command without the two flags that may differ
+        return [
+            x
+            for i, x in enumerate(cmd)
+            if x not in ("--domain", "--mlp-layers") and cmd[i - 1] not in ("--domain", "--mlp-layers")
+        ]
+
+    plan = {
+        st.name: st for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="all", tasks="pretrain,bc,td3bc"))
+    }
+    kinds = (
+        "downstream_bc {}: c-bert (all, full)",
+        "downstream_bc {}: mtm (all, full)",
+        "downstream_bc {}: mlp",
+        "downstream_td3bc {}: mlp",
+    )
     for kind in kinds:
         hopper = plan[kind.format("hopper")].command
         for domain in ("halfcheetah", "walker2d", "ant"):
             st = plan[kind.format(domain)]
-            assert flag(st.command, "--domain") == domain and flag(st.command, "--seeds") == ("20" if kind == "downstream_bc {}: mlp" else "3")
-            assert flag(st.command, "--num-eval-envs") == "16" and "--no-sensor-failure" not in st.command and "--no-dynamics-change" not in st.command
+            assert flag(st.command, "--domain") == domain and flag(st.command, "--seeds") == (
+                "20" if kind == "downstream_bc {}: mlp" else "3"
+            )
+            assert (
+                flag(st.command, "--num-eval-envs") == "16"
+                and "--no-sensor-failure" not in st.command
+                and "--no-dynamics-change" not in st.command
+            )
             if "mlp" in kind and st.command[1] == "downstream_bc.py":
-                assert flag(st.command, "--mlp-layers") == (str(study.MLP_LAYERS[domain]) if domain in study.MLP_LAYERS else None)
+                assert flag(st.command, "--mlp-layers") == (
+                    str(study.MLP_LAYERS[domain]) if domain in study.MLP_LAYERS else None
+                )
             else:
                 assert st.needs == plan[kind.format("hopper")].needs  # the same multi-domain checkpoints (none for the MLP)
             assert strip(st.command) == strip(hopper), (domain, kind)

@@ -8,27 +8,86 @@ import pytest
 
 from conftest import ROOT, run_script
 
-TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2", "--epochs", "0.3",
-        "--wandb-mode", "disabled"]
-BC = ["--domain", "hopper", "--num-steps", "6", "--batch-size", "8", "--seeds", "1", "--num-eval-envs", "2", "--episode-length", "20", "--val-interval", "3",
-      "--bootstrap-reps", "50", "--wandb-mode", "disabled"]  # the evaluation batch of every downstream test (conftest.FAST): compiled once a session
+TINY = [
+    "--n-layer",
+    "1",
+    "--n-head",
+    "2",
+    "--n-embd",
+    "32",
+    "--batch-size",
+    "16",
+    "--eval-interval",
+    "5",
+    "--eval-batches",
+    "2",
+    "--epochs",
+    "0.3",
+    "--wandb-mode",
+    "disabled",
+]
+BC = [
+    "--domain",
+    "hopper",
+    "--num-steps",
+    "6",
+    "--batch-size",
+    "8",
+    "--seeds",
+    "1",
+    "--num-eval-envs",
+    "2",
+    "--episode-length",
+    "20",
+    "--val-interval",
+    "3",
+    "--bootstrap-reps",
+    "50",
+    "--wandb-mode",
+    "disabled",
+]  # the evaluation batch of every downstream test (conftest.FAST): compiled once a session
 
 
 @pytest.mark.slow
 def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data, tmp_path):
     source = open(os.path.join(ROOT, "pasta_cgpt.py")).read()
     assert source.count('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",') == 1
-    (tmp_path / "pasta_mygpt.py").write_text(source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "my-gpt",'))
+    (tmp_path / "pasta_mygpt.py").write_text(
+        source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "my-gpt",')
+    )
     out = {}
     for name, script in (("c-gpt", os.path.join(ROOT, "pasta_cgpt.py")), ("my-gpt", str(tmp_path / "pasta_mygpt.py"))):
         folder = tmp_path / name
         folder.mkdir()
         env = {"PYTHONPATH": ROOT}
-        proc = run_script(script, "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--exp-name", "pre", cwd=folder, env=env)
+        proc = run_script(
+            script,
+            "--domains",
+            "hopper,ant",
+            "--data-dir",
+            str(synthetic_data),
+            *TINY,
+            "--exp-name",
+            "pre",
+            cwd=folder,
+            env=env,
+        )
         assert proc.returncode == 0, proc.stderr[-3000:]
         (ckpt,) = folder.glob("runs/*__pre__*/checkpoint.pt")
-        for argv in (["zeroshot_eval.py", "--checkpoint", str(ckpt), "--num-samples", "12", "--bootstrap-reps", "50", "--wandb-mode", "disabled"],
-                     ["downstream_bc.py", "--checkpoint", str(ckpt), "--data-dir", str(synthetic_data), "--finetune", "full", *BC]):
+        for argv in (
+            [
+                "zeroshot_eval.py",
+                "--checkpoint",
+                str(ckpt),
+                "--num-samples",
+                "12",
+                "--bootstrap-reps",
+                "50",
+                "--wandb-mode",
+                "disabled",
+            ],
+            ["downstream_bc.py", "--checkpoint", str(ckpt), "--data-dir", str(synthetic_data), "--finetune", "full", *BC],
+        ):
             proc = run_script(*argv, cwd=folder, env=env)
             assert proc.returncode == 0, proc.stderr[-3000:]
             assert "notice" not in proc.stderr  # the checkpoint says its attention: nothing is guessed
@@ -49,18 +108,26 @@ def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data,
 
 @pytest.mark.slow
 def test_the_study_plans_a_copied_script(tmp_path):
-    repo = tmp_path / "repo"  # a copy of the scripts, so that the copy below is never seen by a study another test runs in ROOT
+    repo = (
+        tmp_path / "repo"
+    )  # a copy of the scripts, so that the copy below is never seen by a study another test runs in ROOT
     repo.mkdir()
     for name in os.listdir(ROOT):
         if name.endswith(".py"):
             shutil.copy(os.path.join(ROOT, name), repo / name)
     source = (repo / "pasta_cgpt.py").read_text()
-    (repo / "pasta_zz_test_variant.py").write_text(source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "zz-gpt",'))
-    proc = run_script(repo / "study.py", "--dry-run", "--objectives", "zz-gpt", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path)  # beside study.py
+    (repo / "pasta_zz_test_variant.py").write_text(
+        source.replace('OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt",', 'OBJECTIVE, TOKENIZATION, ATTENTION = "zz-gpt",')
+    )
+    proc = run_script(
+        repo / "study.py", "--dry-run", "--objectives", "zz-gpt", "--runs-dir", str(tmp_path / "runs"), cwd=tmp_path
+    )  # beside study.py
     assert proc.returncode == 0, proc.stderr[-3000:]
     for step in ("pretrain zz-gpt on all", "zero-shot zz-gpt (all)", "downstream_bc hopper: zz-gpt (all, full)"):
         assert step in proc.stdout, proc.stdout
     assert "pasta_zz_test_variant.py --domains all" in proc.stdout
-    shutil.copy(repo / "pasta_zz_test_variant.py", repo / "pasta_zz_test_variant2.py")  # two scripts, one objective: a clear error
+    shutil.copy(
+        repo / "pasta_zz_test_variant.py", repo / "pasta_zz_test_variant2.py"
+    )  # two scripts, one objective: a clear error
     proc = run_script(repo / "study.py", "--dry-run", "--objectives", "zz-gpt", cwd=tmp_path)
     assert proc.returncode != 0 and "both pre-train objective 'zz-gpt'" in proc.stderr

@@ -12,8 +12,22 @@ import common
 import zeroshot_eval as Z
 from conftest import run_script
 
-TINY = ["--n-layer", "1", "--n-head", "2", "--n-embd", "32", "--batch-size", "16", "--eval-interval", "5", "--eval-batches", "2",
-        "--wandb-mode", "disabled"]
+TINY = [
+    "--n-layer",
+    "1",
+    "--n-head",
+    "2",
+    "--n-embd",
+    "32",
+    "--batch-size",
+    "16",
+    "--eval-interval",
+    "5",
+    "--eval-batches",
+    "2",
+    "--wandb-mode",
+    "disabled",
+]
 
 
 def episodes(domain, count=40, length=12, seed=0):
@@ -67,7 +81,9 @@ def test_visible_set(level, task, form, hidden, visible):
     domain = "hopper"
     spec = common.DOMAINS[domain]
     torch.manual_seed(0)
-    cfg = common.TransformerConfig(n_layer=2, n_head=2, n_embd=32, modality_head_dim=64)  # wide heads: a random model's argmax varies more
+    cfg = common.TransformerConfig(
+        n_layer=2, n_head=2, n_embd=32, modality_head_dim=64
+    )  # wide heads: a random model's argmax varies more
     model = (common.ModalityTransformer(cfg, [domain]) if level == "modality" else common.Transformer(cfg)).eval()
     with torch.no_grad():  # large random weights, so that the argmax reacts to any input it sees
         for p in model.parameters():
@@ -82,15 +98,39 @@ def test_visible_set(level, task, form, hidden, visible):
     base = predictions(model, steps, start, ends, domain, tok, task, form, level == "modality", level == "causal")
     assert base.shape == (len(ends), spec.obs_dim if task == "FP" else spec.act_dim)
     for which in hidden:
-        changed = predictions(model, perturb(steps, which, ends, spec, gen), start, ends, domain, tok, task, form, level == "modality", level == "causal")
+        changed = predictions(
+            model,
+            perturb(steps, which, ends, spec, gen),
+            start,
+            ends,
+            domain,
+            tok,
+            task,
+            form,
+            level == "modality",
+            level == "causal",
+        )
         assert torch.equal(base, changed), f"{which} leaked into {task}/{form}"
     for which in visible:
-        changed = predictions(model, perturb(steps, which, ends, spec, gen), start, ends, domain, tok, task, form, level == "modality", level == "causal")
+        changed = predictions(
+            model,
+            perturb(steps, which, ends, spec, gen),
+            start,
+            ends,
+            domain,
+            tok,
+            task,
+            form,
+            level == "modality",
+            level == "causal",
+        )
         assert not torch.equal(base, changed), f"{which} is not seen by {task}/{form}"
     if form == "component" and level == "bidirectional":
         # the target component itself is hidden, the other target components are visible
         target = ("s_next" if task == "FP" else "a", 0)
-        changed = predictions(model, perturb(steps, target, ends, spec, gen), start, ends, domain, tok, task, form, False, False)
+        changed = predictions(
+            model, perturb(steps, target, ends, spec, gen), start, ends, domain, tok, task, form, False, False
+        )
         assert torch.equal(base[:, 0], changed[:, 0]) and not torch.equal(base[:, 1:], changed[:, 1:])
 
 
@@ -132,11 +172,23 @@ def test_copy_model_matches_the_copy_reference(task):
 @pytest.mark.slow
 @pytest.mark.parametrize("script", ["pasta_cbert.py", "pasta_cgpt.py", "pasta_smart.py"])
 def test_tiny_end_to_end(script, synthetic_data, tmp_path):
-    proc = run_script(script, "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.5", cwd=tmp_path)
+    proc = run_script(
+        script, "--domains", "hopper,ant", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.5", cwd=tmp_path
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
-    proc = run_script("zeroshot_eval.py", "--checkpoint", str(run_dir / "checkpoint.pt"), "--num-samples", "20", "--bootstrap-reps", "100",
-                      "--wandb-mode", "disabled", cwd=tmp_path)
+    proc = run_script(
+        "zeroshot_eval.py",
+        "--checkpoint",
+        str(run_dir / "checkpoint.pt"),
+        "--num-samples",
+        "20",
+        "--bootstrap-reps",
+        "100",
+        "--wandb-mode",
+        "disabled",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (out,) = (tmp_path / "runs").glob("*zeroshot_eval*/zeroshot.json")
     res = json.load(open(out))["results"]
@@ -156,7 +208,9 @@ def test_bad_input(synthetic_data, tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"garbage")
     proc = run_script("zeroshot_eval.py", "--checkpoint", str(tmp_path / "bad.pt"), cwd=tmp_path)
     assert proc.returncode != 0 and "not a usable PASTA checkpoint" in proc.stderr and "Traceback" not in proc.stderr
-    proc = run_script("pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.2", cwd=tmp_path)
+    proc = run_script(
+        "pasta_cbert.py", "--domains", "hopper", "--data-dir", str(synthetic_data), *TINY, "--epochs", "0.2", cwd=tmp_path
+    )
     (run_dir,) = (tmp_path / "runs").iterdir()
     proc = run_script("zeroshot_eval.py", "--checkpoint", str(run_dir / "checkpoint.pt"), "--domains", "ant", cwd=tmp_path)
     assert proc.returncode != 0 and "not in the checkpoint" in proc.stderr
