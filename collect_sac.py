@@ -418,9 +418,8 @@ if __name__ == "__main__":
             carry = (learner, buffer, env_state, ep_return, ep_length, jnp.zeros((A, 3)), key)
             carry, losses = jax.lax.scan(iteration, carry, it0 + jnp.arange(args.chunk_steps))
             learner, buffer, env_state, ep_return, ep_length, stats, key = carry
-            env_state = jax.tree.map(
-                lambda x: jnp.asarray(x, x.dtype), env_state
-            )  # strong types, as reset's: one compile, not two
+            # strong types, as reset's: one compile, not two
+            env_state = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), env_state)
             return learner, buffer, env_state, ep_return, ep_length, key, stats, losses.mean(0)
 
         # deterministic evaluation of every agent, beside the two reference policies: zero action and uniform random actions

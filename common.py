@@ -418,9 +418,8 @@ class Block(nn.Module):
         if query is None:
             x = x + self.attn(self.ln1(x), attn_mask, causal, rope)
             return x + self.mlp(self.ln2(x))
-        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(
-            self.ln1(x), attn_mask, causal, rope, query
-        )  # (B, 1, D)
+        # (B, 1, D)
+        x_q = x[torch.arange(len(x), device=x.device), query][:, None] + self.attn(self.ln1(x), attn_mask, causal, rope, query)
         return (x_q + self.mlp(self.ln2(x_q)))[:, 0]
 
 

@@ -316,9 +316,8 @@ def rollout(
     for t in tqdm(range(horizon), desc=f"rollout seed {seed}, {E} envs", leave=False):
         for e in [e for e in record if alive[e]]:
             trajectories[e].append((np.asarray(state.pipeline_state.q[e]), np.asarray(state.pipeline_state.qd[e])))
-        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(
-            fill, device=device
-        )  # (E, K), failed sensors read `fill`
+        # (E, K), failed sensors read `fill`
+        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(fill, device=device)
         rows = torch.arange(E, device=device) * horizon + t
         observed = tokenizer.encode(o, "observations")
         history[rows, : spec.obs_dim] = torch.where(keep > 0, observed, tokenizer.mask_token) if mask_failed else observed
@@ -372,9 +371,8 @@ class Policy(nn.Module):
     def __init__(self, encoder, args: Args, spec, obs_mean, obs_std, causal: bool, tokenizer=None):
         super().__init__()
         self.encoder, self.causal = encoder, causal
-        self.bins = (
-            tokenizer if encoder is None and args.mlp_input == "bins" else None
-        )  # the MLP on the tokenizer's resolution
+        # the MLP on the tokenizer's resolution
+        self.bins = tokenizer if encoder is None and args.mlp_input == "bins" else None
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
         if encoder is None:
@@ -531,9 +529,8 @@ if __name__ == "__main__":
     sampled = torch.zeros(len(obs), dtype=torch.bool)
     sampled[val_steps] = True
     val_episodes_first = torch.unique(episode_start[val_steps])  # (E,) first steps of the held-out episodes sampled
-    val_horizon = torch.stack(
-        [val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first]
-    )  # (E,) up to the last sampled step
+    # (E,) up to the last sampled step
+    val_horizon = torch.stack([val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first])
 
     @torch.no_grad()
     def own_action_error(policy):  # the same held-out steps, each window's past actions the policy's own, as in a rollout

@@ -313,9 +313,8 @@ def rollout(
     for t in tqdm(range(horizon), desc=f"rollout seed {seed}, {E} envs", leave=False):
         for e in [e for e in record if alive[e]]:
             trajectories[e].append((np.asarray(state.pipeline_state.q[e]), np.asarray(state.pipeline_state.qd[e])))
-        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(
-            fill, device=device
-        )  # (E, K), failed sensors read `fill`
+        # (E, K), failed sensors read `fill`
+        o = torch.from_dlpack(state.obs).to(device) * keep + (1 - keep) * torch.as_tensor(fill, device=device)
         rows = torch.arange(E, device=device) * horizon + t
         observed = tokenizer.encode(o, "observations")
         history[rows, : spec.obs_dim] = torch.where(keep > 0, observed, tokenizer.mask_token) if mask_failed else observed
@@ -519,9 +518,8 @@ if __name__ == "__main__":
     sampled = torch.zeros(len(obs), dtype=torch.bool)
     sampled[val_steps] = True
     val_episodes_first = torch.unique(episode_start[val_steps])  # (E,) first steps of the held-out episodes sampled
-    val_horizon = torch.stack(
-        [val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first]
-    )  # (E,) up to the last sampled step
+    # (E,) up to the last sampled step
+    val_horizon = torch.stack([val_steps[episode_start[val_steps] == e].max() - e + 1 for e in val_episodes_first])
 
     @torch.no_grad()
     def own_action_error(policy):  # the same held-out steps, each window's past actions the policy's own, as in a rollout

@@ -124,9 +124,8 @@ if __name__ == "__main__":
         scratch = tempfile.mkdtemp(prefix=".minari-export-", dir=os.path.dirname(root))
         try:
             os.environ["MINARI_DATASETS_PATH"] = scratch
-            warnings.filterwarnings(
-                "ignore", message=".*(eval_env|env_spec).*", category=UserWarning
-            )  # no Gymnasium env: Brax
+            # no Gymnasium env: Brax
+            warnings.filterwarnings("ignore", message=".*(eval_env|env_spec).*", category=UserWarning)
             minari.create_dataset_from_buffers(
                 dataset_id=ids[d],
                 buffer=buffers,

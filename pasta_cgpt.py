@@ -22,11 +22,9 @@ import tyro
 
 import common
 
-OBJECTIVE, TOKENIZATION, ATTENTION = (
-    "c-gpt",
-    "component",
-    "causal",
-)  # what the checkpoint says of itself: downstream scripts read it
+# the objective, its tokens (component or modality) and its attention (causal or bidirectional): they choose the model and the
+# attention below, and the checkpoint says them of itself for the downstream scripts
+OBJECTIVE, TOKENIZATION, ATTENTION = "c-gpt", "component", "causal"
 
 
 @dataclass
@@ -206,6 +204,10 @@ def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wa
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if TOKENIZATION not in ("component", "modality") or ATTENTION not in ("causal", "bidirectional"):
+        raise SystemExit(
+            f"error: TOKENIZATION {TOKENIZATION!r} / ATTENTION {ATTENTION!r}: valid are component or modality / causal or bidirectional"
+        )
     ddp = int(os.environ.get("RANK", -1)) != -1
     if ddp:
         torch.distributed.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
@@ -219,14 +221,14 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = (
-        torch.Generator()
-    )  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
+    # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
+    gen = torch.Generator()
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
     cfg = common.TransformerConfig(n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd, context_len=args.context_len)
-    model = common.Transformer(cfg).to(device)
+    model = common.Transformer(cfg) if TOKENIZATION == "component" else common.ModalityTransformer(cfg, list(data))
+    model = model.to(device)
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
     optimizer = torch.optim.AdamW(

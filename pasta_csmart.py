@@ -28,11 +28,9 @@ import tyro
 
 import common
 
-OBJECTIVE, TOKENIZATION, ATTENTION = (
-    "c-smart",
-    "component",
-    "bidirectional",
-)  # what the checkpoint says of itself: downstream scripts read it
+# the objective, its tokens (component or modality) and its attention (causal or bidirectional): they choose the model and the
+# attention below, and the checkpoint says them of itself for the downstream scripts
+OBJECTIVE, TOKENIZATION, ATTENTION = "c-smart", "component", "bidirectional"
 
 
 @dataclass
@@ -232,7 +230,7 @@ def objective(model, batch, progress, tokenizer, args, gen):
         inputs.to(device, non_blocking=True),
         batch["components"].to(device, non_blocking=True),
         batch["valid"].to(device, non_blocking=True),
-        causal=False,
+        causal=ATTENTION == "causal",
     )  # (B, T, D)
     domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
@@ -271,6 +269,10 @@ def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wa
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if TOKENIZATION not in ("component", "modality") or ATTENTION not in ("causal", "bidirectional"):
+        raise SystemExit(
+            f"error: TOKENIZATION {TOKENIZATION!r} / ATTENTION {ATTENTION!r}: valid are component or modality / causal or bidirectional"
+        )
     ddp = int(os.environ.get("RANK", -1)) != -1
     if ddp:
         torch.distributed.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
@@ -284,14 +286,14 @@ if __name__ == "__main__":
     if args.batch_size % world:
         raise SystemExit(f"error: --batch-size {args.batch_size} is not divisible by {world} processes")
     torch.manual_seed(args.seed)
-    gen = (
-        torch.Generator()
-    )  # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
+    # batches and masks: reseeded from (seed, rank, step) at every step, so a resumed run goes on where it stopped
+    gen = torch.Generator()
 
     tokenizer = common.Tokenizer()
     data = load_datasets(args, tokenizer)
     cfg = common.TransformerConfig(n_layer=args.n_layer, n_head=args.n_head, n_embd=args.n_embd, context_len=args.context_len)
-    model = common.Transformer(cfg).to(device)
+    model = common.Transformer(cfg) if TOKENIZATION == "component" else common.ModalityTransformer(cfg, list(data))
+    model = model.to(device)
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
     optimizer = torch.optim.AdamW(

@@ -110,9 +110,8 @@ def load_runs(root: str, exp_prefix: str = "", run_dirs=()):
             continue
         pre = run.get("pretrain_domains") or []
         method = {"mlp": "mlp", "scratch": "scratch", "random": "random features"}.get(run["baseline"], "pretrained")
-        method = (
-            "mlp on bins" if method == "mlp" and run.get("args", {}).get("mlp_input", "raw") != "raw" else method
-        )  # a control: in no MLP cell
+        # a control: in no MLP cell
+        method = "mlp on bins" if method == "mlp" and run.get("args", {}).get("mlp_input", "raw") != "raw" else method
         curves = run.get("held_out_curves", {})
 
         def row(method, task, variant, seed, score, **policy):
@@ -384,9 +383,8 @@ def mlp_tuning_table(tuning_rows, reps, seed):
     for domain in DOMAINS:
         found = {}
         for layers in sorted({r["mlp_layers"] for r in select(tuning_rows, domain=domain)}):
-            group = select(
-                tuning_rows, domain=domain, mlp_layers=layers, task="standard", method="mlp"
-            )  # not the run's references
+            # not the run's references
+            group = select(tuning_rows, domain=domain, mlp_layers=layers, task="standard", method="mlp")
             if (m := score_matrix(group)) is not None:
                 found[layers] = (
                     estimate(m, "mean", reps, seed),
@@ -554,9 +552,8 @@ def tables(rows, reps, seed, paper=None):
             sel = select(rows, domain=domain, algorithm=algorithm, task=kind)
             mlp = score_matrix(select(sel, method="mlp"))
             n = len({r["variant"] for r in sel}) or {"sensor_failure": 11, "dynamics_change": 4}.get(kind, 1)
-            multi = select(
-                sel, method="pretrained", multi_domain=True
-            )  # the paper's Table 1: models pre-trained on all domains
+            # the paper's Table 1: models pre-trained on all domains
+            multi = select(sel, method="pretrained", multi_domain=True)
             mod = best(select(multi, tokenization="modality"), ("objective", "finetune"), "mean", reps, seed)
             comp = best(select(multi, tokenization="component"), ("objective", "finetune"), "mean", reps, seed)
             ref = " / ".join(
@@ -1154,9 +1151,8 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
                 ax.set_xlabel("pre-training epochs"),
                 ax.set_xticks(epochs, [f"{e:g}" for e in epochs]),
             )
-            ax.set_xlim(
-                min(epochs) / 1.25, max(epochs) * 1.25
-            )  # set, not autoscaled: a panel whose points are all missing has no data to scale
+            # set, not autoscaled: a panel whose points are all missing has no data to scale
+            ax.set_xlim(min(epochs) / 1.25, max(epochs) * 1.25)
         fig.suptitle("Pre-training budget curve: C-BERT, all four domains"), fig.tight_layout()
         fig.savefig(os.path.join(out, "pretraining_curve.png"), dpi=100), plt.close(fig)
         written.append("pretraining_curve.png")

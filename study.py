@@ -133,19 +133,9 @@ class Args:
     """resources of the report job"""
 
 
-STANDARD_RECIPE = [
-    "--lr-schedule",
-    "cosine",
-    "--warmup-fraction",
-    "0.05",
-    "--grad-clip",
-    "1.0",
-    "--weight-decay",
-    "0.01",
-    "--adam-betas",
-    "0.9",
-    "0.95",
-]
+STANDARD_RECIPE = (
+    "--lr-schedule cosine --warmup-fraction 0.05 --grad-clip 1.0 --weight-decay 0.01 --adam-betas 0.9 0.95"
+).split()
 RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's constant Adam, then a warm-up + cosine schedule, alone and with more
     "constant": [],
     "cosine": STANDARD_RECIPE,
@@ -561,9 +551,8 @@ def match_run(runs_dir: str, exp_name: str, cmd: list, ignore=(), holding=""):
     for run in reversed(runs):
         if (not holding or os.path.exists(os.path.join(run, holding))) and first_difference(run, cmd, ignore) is None:
             return run, ""
-    named = find_run(
-        runs_dir, exp_name, cmd[cmd.index("--domain") + 1] if "--domain" in cmd else "*"
-    )  # another domain's run is not stale
+    # another domain's run is not stale
+    named = find_run(runs_dir, exp_name, cmd[cmd.index("--domain") + 1] if "--domain" in cmd else "*")
     return None, (
         f"stale: {os.path.basename(named)} was made differently ({first_difference(named, cmd, ignore)}); a new run is planned"
         if named
@@ -859,9 +848,8 @@ def plan(args: Args):
     for obj in objectives:
         pretrain(obj, "all", epochs_study, f"pretrain {obj} on all", "pretrain" in tasks)
         for d in domains if obj == "c-bert" and "single-domain" in tasks else []:
-            found = os.path.exists(
-                os.path.join(args.data_dir, f"{d}.npz")
-            )  # single-domain pre-training gets the multi-domain model's steps
+            # single-domain pre-training gets the multi-domain model's steps
+            found = os.path.exists(os.path.join(args.data_dir, f"{d}.npz"))
             pretrain(
                 obj,
                 d,
@@ -938,9 +926,8 @@ def plan(args: Args):
                 [f"pretrain {obj} on {dom}"],
             )
     for d in domains:
-        double = bc_doubled(
-            args, b, d, checkpoints.get(("c-bert", "all", epochs_study))
-        )  # this domain's transformers train twice the steps
+        # this domain's transformers train twice the steps
+        double = bc_doubled(args, b, d, checkpoints.get(("c-bert", "all", epochs_study)))
         first, wait = (
             len(steps),
             set(),
@@ -952,9 +939,8 @@ def plan(args: Args):
             ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
             ("downstream_bc.py", None, None, "full", "mlp"),
         ]  # Table 2 (with --tasks single-domain), Figure 3b
-        jobs += (
-            [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []
-        )  # the representation control
+        # the representation control
+        jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [
             ("downstream_td3bc.py", None, None, "full", "mlp")
         ]
@@ -1101,9 +1087,8 @@ def plan(args: Args):
             modality = any(SCRIPTS[o][1] == "modality" for o in PRETRAIN if f": {o} (" in st.name)
             first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
             seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
-            policies = st.run and all(
-                os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds
-            )  # every seed's, as --load-model needs
+            # every seed's, as --load-model needs
+            policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)
             values = [
                 v
                 for v in ("mean", "mask")
@@ -1272,9 +1257,8 @@ if __name__ == "__main__":
     print(f"{len(steps)} steps, {done} done already")
     for i, step in enumerate(steps, 1):
         name, state, needs = step.name, step.state, step.needs
-        cmd = job_command(
-            step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0
-        )  # what the step's job really runs
+        # what the step's job really runs
+        cmd = job_command(step, getattr(args, step.stage).gpus if args.launcher == "submitit" else 0)
         print(
             f"[{i:>2}/{len(steps)}] {state:<7} {name}{seeds_done(step.command)}"
             + (f"\n          {step.note}" if step.note else "")

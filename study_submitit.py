@@ -109,9 +109,8 @@ def launch_submitit(args, plan, job_command, missing_output):
     import submitit
 
     os.makedirs(os.path.join(args.log_dir, "claims"), exist_ok=True)
-    here = os.path.dirname(
-        os.path.abspath(__file__)
-    )  # the jobs unpickle study_submitit.StepJob and study.Args: they must find these modules
+    # the jobs unpickle study_submitit.StepJob and study.Args: they must find these modules
+    here = os.path.dirname(os.path.abspath(__file__))
     os.environ["PYTHONPATH"] = os.pathsep.join([here] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
     executor = submitit.AutoExecutor(
         folder=os.path.join(args.log_dir, "%j"), cluster=None if args.cluster == "auto" else args.cluster

@@ -64,9 +64,8 @@ def time_loop():
 def time_env():
     state = reset(jax.random.split(jax.random.PRNGKey(0), E))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (cli.steps, E, spec.act_dim), minval=-1.0, maxval=1.0)
-    state = jax.block_until_ready(
-        step(step(state, actions[0]), actions[0])
-    )  # the 2nd call compiles again (reset's state types)
+    # the 2nd call compiles again (reset's state types)
+    state = jax.block_until_ready(step(step(state, actions[0]), actions[0]))
     t = time.perf_counter()
     for i in range(cli.steps):  # blocking on every step, as the rollout does when it reads the observation
         state = jax.block_until_ready(step(state, actions[i]))

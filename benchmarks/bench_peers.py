@@ -141,9 +141,8 @@ def step(name, model, head, opt, kind):
     if kind == "pretrain":
         h = hidden_states(name, model, False)[valid]
         logits = model.logits(h) if name != "torch" else model.head(h)
-        loss = (common.bin_cross_entropy if name == "ours" else F.cross_entropy)(
-            logits.float(), targets[valid]
-        )  # ours: as the scripts score bins
+        # ours: as the scripts score bins
+        loss = (common.bin_cross_entropy if name == "ours" else F.cross_entropy)(logits.float(), targets[valid])
     else:
         loss = F.mse_loss(torch.tanh(head(hidden_states(name, model, True))), actions)
     opt.zero_grad(set_to_none=True)

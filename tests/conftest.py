@@ -38,21 +38,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # end, instead of a long file starting last while the other worker idles. One exception: test_collect_sac.py second, so that the two
 # workers start on different compiles; test_downstream_bc.py then finds the evaluation test_downstream_resume.py compiled in the cache
 # (started together, both compiled it: 2 x 30 s).
-SLOWEST_FIRST = [
-    "test_downstream_resume.py",
-    "test_collect_sac.py",
-    "test_downstream_bc.py",
-    "test_pretrain.py",
-    "test_study.py",
-    "test_downstream.py",
-    "test_variant.py",
-    "test_zeroshot.py",
-    "test_report.py",
-    "test_modality.py",
-    "test_export_minari.py",
-    "test_common.py",
-    "test_forkserver.py",
-]
+SLOWEST_FIRST = (
+    "test_downstream_resume.py test_collect_sac.py test_downstream_bc.py test_pretrain.py test_study.py "
+    "test_downstream.py test_variant.py test_zeroshot.py test_report.py test_modality.py test_export_minari.py "
+    "test_common.py test_forkserver.py"
+).split()
 
 
 def pytest_collection_modifyitems(items):
@@ -224,42 +214,14 @@ def run_script(script, *argv, cwd, env=None, timeout=600):
 
 # ------------------------------------------------------------------------------------ downstream runs
 
-TINY_PRETRAIN = [
-    "--n-layer",
-    "2",
-    "--n-head",
-    "2",
-    "--n-embd",
-    "32",
-    "--batch-size",
-    "16",
-    "--eval-interval",
-    "5",
-    "--eval-batches",
-    "2",
-    "--wandb-mode",
-    "disabled",
-]
+TINY_PRETRAIN = (
+    "--n-layer 2 --n-head 2 --n-embd 32 --batch-size 16 --eval-interval 5 --eval-batches 2 --wandb-mode disabled"
+).split()
 # the downstream tests' budget: every one of them evaluates the 16 settings x 2 envs for 20 steps, one compiled Brax program
-FAST = [
-    "--num-steps",
-    "6",
-    "--batch-size",
-    "8",
-    "--seeds",
-    "2",
-    "--num-eval-envs",
-    "2",
-    "--episode-length",
-    "20",
-    "--bootstrap-reps",
-    "50",
-    "--val-interval",
-    "3",
-    "--save-model",
-    "--wandb-mode",
-    "disabled",
-]
+FAST = (
+    "--num-steps 6 --batch-size 8 --seeds 2 --num-eval-envs 2 --episode-length 20 --bootstrap-reps 50 --val-interval "
+    "3 --save-model --wandb-mode disabled"
+).split()
 
 
 @pytest.fixture(scope="session")

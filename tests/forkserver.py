@@ -22,28 +22,10 @@ import sys
 import threading
 import traceback
 
-PRELOAD = [
-    "numpy",
-    "torch",
-    "torch._dynamo",
-    "torch.nn",
-    "torch.optim",
-    "tyro",
-    "tqdm",
-    "wandb",
-    "jax",
-    "jax.numpy",
-    "flax.linen",
-    "optax",
-    "brax",
-    "brax.envs",
-    "brax.io.mjcf",
-    "mujoco",
-    "imageio",
-    "matplotlib",
-    "rliable.library",
-    "rliable.metrics",
-]
+PRELOAD = (
+    "numpy torch torch._dynamo torch.nn torch.optim tyro tqdm wandb jax jax.numpy flax.linen optax brax brax.envs "
+    "brax.io.mjcf mujoco imageio matplotlib rliable.library rliable.metrics"
+).split()
 BASE_PATH = [
     p for p in sys.path[1:] if p not in os.environ.get("PYTHONPATH", "").split(os.pathsep)
 ]  # the interpreter's own entries
@@ -61,9 +43,8 @@ def run(request):
         (2, request["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC),
     ):
         os.dup2(os.open(path, flags, 0o644), fd)
-    signal.signal(
-        signal.SIGINT, signal.default_int_handler
-    )  # Ctrl-C raises KeyboardInterrupt, as in a python started from a shell, even
+    # Ctrl-C raises KeyboardInterrupt, as in a python started from a shell, even
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     # where the tests run with SIGINT ignored (nohup ... &), which the server inherited
     script = request["argv"][0]
     sys.argv = list(request["argv"])

@@ -47,39 +47,17 @@ def test_split_episodes():
 
 
 def test_clearly_above():
-    assert clearly_above(2100, [1000, 100]) and not clearly_above(
-        1400, [1000, 100]
-    )  # hopper standing still returns about 1000
+    # hopper standing still returns about 1000
+    assert clearly_above(2100, [1000, 100]) and not clearly_above(1400, [1000, 100])
     assert clearly_above(150, [0, -100]) and not clearly_above(90, [0, -100])  # halfcheetah: 100 above a reference near 0
 
 
 # a tiny run: 2 chunks of 50 iterations x 8 envs (the first on random actions), evaluated after each (spring: the cheapest Brax backend to trace and compile)
-TINY = [
-    "--domains",
-    "hopper",
-    "--backend",
-    "spring",
-    "--num-agents",
-    "2",
-    "--total-timesteps",
-    "800",
-    "--num-envs",
-    "8",
-    "--learning-starts",
-    "400",
-    "--episode-length",
-    "50",
-    "--chunk-steps",
-    "50",
-    "--num-eval-envs",
-    "4",
-    "--buffer-size",
-    "4000",
-    "--eval-interval",
-    "400",
-    "--wandb-mode",
-    "disabled",
-]
+TINY = (
+    "--domains hopper --backend spring --num-agents 2 --total-timesteps 800 --num-envs 8 --learning-starts 400 "
+    "--episode-length 50 --chunk-steps 50 --num-eval-envs 4 --buffer-size 4000 --eval-interval 400 --wandb-mode "
+    "disabled"
+).split()
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +78,8 @@ def test_the_expert_is_kept_and_rendered(tiny_dataset):
         info = json.loads(str(f["info"]))
         kernels = {k: f[k].shape for k in f.files if k.endswith("kernel")}
     assert info["obs_dim"] == 11 and info["act_dim"] == 3 and len(info["seeds"]) == 2
-    assert sorted(kernels.values()) == sorted(
-        [(2, 11, 256), (2, 256, 256), (2, 256, 3), (2, 256, 3)]
-    )  # 2 agents: two hidden layers, mean, log std
+    # 2 agents: two hidden layers, mean, log std
+    assert sorted(kernels.values()) == sorted([(2, 11, 256), (2, 256, 256), (2, 256, 3), (2, 256, 3)])
     (video,) = (out / "videos").glob("*/hopper_expert.mp4")
     frames = imageio.mimread(str(video))
     assert 0 < len(frames) <= 50 and frames[0].shape == (240, 320, 3) and f"{len(frames)} steps" in proc.stdout
@@ -190,9 +167,8 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     assert not (tmp_path / "hopper.npz").exists()
     with np.load(ckpt) as f:
         info = json.loads(str(f["info"]))
-    assert 50 <= info["it"] < 100 and all(
-        c[0] <= info["it"] * 8 for c in info["curve"]
-    )  # stopped after a chunk, before the end
+    # stopped after a chunk, before the end
+    assert 50 <= info["it"] < 100 and all(c[0] <= info["it"] * 8 for c in info["curve"])
     # resuming with other settings is refused in one line
     other = run_python([*argv[:-2], "--num-envs", "4"], cwd=tmp_path, env=dict(os.environ))
     assert (
@@ -204,9 +180,8 @@ def test_interrupted_collection_resumes_where_it_stopped(tiny_dataset, tmp_path)
     assert done.returncode == 0 and f"resuming from {ckpt} at {info['it'] * 8:,} steps" in done.stdout, done.stderr[-3000:]
     a, b = np.load(reference / "hopper.npz"), np.load(tmp_path / "hopper.npz")
     meta_a, meta_b = json.loads(str(a["metadata"])), json.loads(str(b["metadata"]))
-    assert (
-        meta_b["steps_per_agent"] == 800 and meta_b["learning_curve"] == meta_a["learning_curve"]
-    )  # continued, not restarted
+    # continued, not restarted
+    assert meta_b["steps_per_agent"] == 800 and meta_b["learning_curve"] == meta_a["learning_curve"]
     for k in a.files:
         if k != "metadata":
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -79,9 +79,8 @@ def test_float32_input_gives_the_same_bins_on_both_paths():
     tok = Tokenizer()
     x = np.random.default_rng(0).normal(0, 3, 2_000_000).astype(np.float32)
     np.testing.assert_array_equal(tok.encode(torch.from_numpy(x)).numpy(), tok.encode(x))
-    edges = tok.inverse_mu_law(np.linspace(-1, 1, tok.num_bins + 1)).astype(
-        np.float32
-    )  # values at the bin edges, rounded to float32
+    # values at the bin edges, rounded to float32
+    edges = tok.inverse_mu_law(np.linspace(-1, 1, tok.num_bins + 1)).astype(np.float32)
     near = np.concatenate([np.nextafter(edges, -np.inf), edges, np.nextafter(edges, np.inf)]).astype(np.float32)
     np.testing.assert_array_equal(tok.encode(torch.from_numpy(near)).numpy(), tok.encode(near))
 

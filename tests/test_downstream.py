@@ -52,9 +52,8 @@ def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
         state = step(state, jnp.repeat(a, 3, 0))
     obs = np.asarray(state.obs)
     assert obs.shape == (3, common.DOMAINS["hopper"].obs_dim)  # the filler env's results are dropped
-    np.testing.assert_allclose(
-        obs[0], obs[2], atol=1e-5
-    )  # the same gravity in two chunks: the same dynamics, each env its own gravity
+    # the same gravity in two chunks: the same dynamics, each env its own gravity
+    np.testing.assert_allclose(obs[0], obs[2], atol=1e-5)
     assert np.abs(obs[1] - obs[0]).max() > 1e-2
 
 
@@ -234,9 +233,8 @@ def test_the_mlp_on_bins_sees_the_observations_the_transformer_sees():
     )
     bins.load_state_dict(raw.state_dict())  # the same weights: only the input differs
     seen = tok.decode(tok.encode(obs))
-    assert torch.equal(bins(obs=obs), raw(obs=seen)) and torch.equal(
-        bins(obs=seen), raw(obs=seen)
-    )  # bin centres stay in their bins
+    # bin centres stay in their bins
+    assert torch.equal(bins(obs=obs), raw(obs=seen)) and torch.equal(bins(obs=seen), raw(obs=seen))
     assert (bins(obs=obs) - raw(obs=obs)).abs().max() > 1e-4
 
 

@@ -10,12 +10,10 @@ from conftest import check_finetuned, check_scores, run_downstream, run_script
 @pytest.mark.slow
 @pytest.mark.parametrize("finetune", ["probe", "last-layer"])  # full: tests/test_downstream_resume.py's uninterrupted BC run
 def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
-    longer = (
-        ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []
-    )  # 50 x 8 windows > the 360 steps: the trunk is cached
-    longer += (
-        ["--past-actions", "mask"] if finetune == "probe" else []
-    )  # no past actions in any window: its own and the dataset's look the same
+    # 50 x 8 windows > the 360 steps: the trunk is cached
+    longer = ["--num-steps", "50", "--val-interval", "25"] if finetune == "last-layer" else []
+    # no past actions in any window: its own and the dataset's look the same
+    longer += ["--past-actions", "mask"] if finetune == "probe" else []
     run_dir, out = run_downstream(
         "downstream_bc.py", tmp_path, synthetic_data, "--checkpoint", str(tiny_checkpoint), "--finetune", finetune, *longer
     )

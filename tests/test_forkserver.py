@@ -53,9 +53,8 @@ def test_a_forked_script_is_a_fresh_process(tmp_path, monkeypatch):
     assert "runpy" not in crash.stderr and "forkserver" not in crash.stderr  # the script's frames, as python prints them
     with pytest.raises(subprocess.TimeoutExpired):
         run_python([tmp_path / "probe.py", "sleep"], cwd=tmp_path, env=env, timeout=3)
-    assert (
-        run_python([tmp_path / "probe.py"], cwd=tmp_path, env=env).returncode == 0
-    )  # the server still serves after a timeout
+    # the server still serves after a timeout
+    assert run_python([tmp_path / "probe.py"], cwd=tmp_path, env=env).returncode == 0
     started = Started([tmp_path / "probe.py", "sleep"], cwd=tmp_path, env=env)  # started, not waited for: polled, then killed
     assert started.pid != os.getpid() and started.poll() is None
     started.send_signal(signal.SIGKILL)

@@ -14,20 +14,7 @@ import pasta_mtm
 import pasta_smart
 from conftest import ROOT, run_script
 
-TINY = [
-    "--n-layer",
-    "1",
-    "--n-head",
-    "2",
-    "--n-embd",
-    "32",
-    "--batch-size",
-    "16",
-    "--eval-interval",
-    "5",
-    "--eval-batches",
-    "2",
-]
+TINY = "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 16 --eval-interval 5 --eval-batches 2".split()
 
 
 def step_data(domain, lengths=(30, 12, 40), seed=0):

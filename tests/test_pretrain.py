@@ -19,20 +19,7 @@ import pasta_csmart
 from conftest import ROOT, run_script, start_script, write_synthetic_dataset
 
 SCRIPTS = ["pasta_cgpt.py", "pasta_cbert.py", "pasta_cmtm.py", "pasta_csmart.py"]
-TINY = [
-    "--n-layer",
-    "1",
-    "--n-head",
-    "2",
-    "--n-embd",
-    "32",
-    "--batch-size",
-    "16",
-    "--eval-interval",
-    "5",
-    "--eval-batches",
-    "2",
-]
+TINY = "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 16 --eval-interval 5 --eval-batches 2".split()
 
 
 def windows(domain="hopper", n=512, seed=0, lengths=(60, 60, 60)):
@@ -183,9 +170,8 @@ def test_csmart_masks():
         k, k_obs = pasta_csmart.curriculum(progress, G)
         for b in range(256):
             steps_with_action = set(group[b][kinds[b] == common.KIND_ACTION].tolist())
-            assert len(set(group[b][hp[b]].tolist())) == min(
-                int(k[b]), len(steps_with_action)
-            )  # every row with an action has a target
+            # every row with an action has a target
+            assert len(set(group[b][hp[b]].tolist())) == min(int(k[b]), len(steps_with_action))
             states = set(group[b][hm[b] & (kinds[b] == common.KIND_STATE)].tolist())
             assert len(states) == min(int(k_obs[b]), max(0, int(G[b]) - 2)) and not states & {0, int(G[b]) - 1}
     # the component that has to be masked is a random one, not the first: every component of s_t is masked equally often
@@ -341,9 +327,8 @@ def test_interrupted_run_resumes_with_the_next_batches(synthetic_data, tmp_path)
     ):  # on a loaded machine the run (about 2 s after its first metrics) can end before the Ctrl-C lands: try again
         cut = tmp_path / f"cut{attempt}"
         cut.mkdir()
-        proc = start_script(
-            "pasta_cbert.py", *argv, cwd=cut
-        )  # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
+        # Ctrl-C raises KeyboardInterrupt there even if pytest runs with it ignored (nohup ... &)
+        proc = start_script("pasta_cbert.py", *argv, cwd=cut)
         deadline = time.time() + 300
         while time.time() < deadline and proc.poll() is None and not list(cut.glob("runs/*/metrics.jsonl")):
             time.sleep(0.01)
@@ -389,9 +374,8 @@ def test_torchrun_two_processes(synthetic_data, tmp_path):
         timeout=600,
         env=dict(os.environ, WANDB_MODE="disabled", OMP_NUM_THREADS="1"),
     )
-    errors = "\n".join(
-        line for line in proc.stderr.splitlines() if not line.startswith("wandb:")
-    )  # rank 0's wandb summary would crowd out a rank's error
+    # rank 0's wandb summary would crowd out a rank's error
+    errors = "\n".join(line for line in proc.stderr.splitlines() if not line.startswith("wandb:"))
     assert proc.returncode == 0, errors[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()  # rank 0 alone writes
     config = json.load(open(run_dir / "config.json"))

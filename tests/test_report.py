@@ -85,9 +85,8 @@ def test_cells_equal_rliable_on_the_same_arrays(tmp_path):
     cells = [c.strip() for c in line.split("|")[1:-1]]
     assert cells[3] == "—"  # no modality-level run: missing, not filled in
     assert cells[2] != "—"  # the MLP baseline is there
-    assert all(
-        c.count("—") == 6 for c in section(md, "Table 1") if c.startswith("| ant | IL")
-    )  # nothing at all for ant, no paper file given
+    # nothing at all for ant, no paper file given
+    assert all(c.count("—") == 6 for c in section(md, "Table 1") if c.startswith("| ant | IL"))
     # the paper's numbers beside ours, from the repository's copy of its Table 1 and Table 2
     with_paper = report.tables(rows, 500, 7, report.paper_results(report.Args().paper))
     line = next(line for line in with_paper.splitlines() if line.startswith("| hopper | IL"))
@@ -137,9 +136,8 @@ def test_best_of_objectives_and_missing_table2(tmp_path):
     line = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure [11]"))
     high_matrix = report.score_matrix(report.select(rows, objective="smart", task="sensor_failure"))
     assert report.cell(report.estimate(high_matrix, "mean", 300, 0), ("smart", "full")) in line  # the best group, named
-    assert (
-        line.split("|")[-3].strip() == "—"
-    )  # the single-domain C-BERT is not Table 1's component level (multi-domain models only)
+    # the single-domain C-BERT is not Table 1's component level (multi-domain models only)
+    assert line.split("|")[-3].strip() == "—"
     t2 = next(line for line in md.splitlines() if line.startswith("| walker2d | Sensor failure |"))
     cells = [c.strip() for c in t2.split("|")[1:-1]]
     assert cells[2] == "—" and cells[3] != "—" and cells[4] == "—" and cells[5] == "—"  # only single-domain exists
@@ -402,9 +400,8 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
         200,
         0,
     )
-    assert (
-        report.cell(alone, ("c-bert", "full")) in il and "5.000" not in md.split("## Downstream budget")[0]
-    )  # the budget run's 5.0 is in no other table
+    # the budget run's 5.0 is in no other table
+    assert report.cell(alone, ("c-bert", "full")) in il and "5.000" not in md.split("## Downstream budget")[0]
     budget = {
         c[1]: c
         for c in (
@@ -543,9 +540,8 @@ def test_animation_tiles_labelled_videos_and_holds_an_ended_episode(tmp_path):
     assert gif.width == 120 and band > 0
     left, right = [f[band + 5 : band + 35, 5:55] for f in frames], [f[band + 5 : band + 35, 65:115] for f in frames]
     assert all(np.abs(left[i + 1] - left[i]).mean() > 5 for i in range(n - 1))  # the long episode moves on every frame
-    assert np.abs(right[2] - right[1]).mean() > 5 and all(
-        np.abs(right[i] - right[2]).max() <= 2 for i in (3, 4)
-    )  # the short one ends: held
+    # the short one ends: held
+    assert np.abs(right[2] - right[1]).mean() > 5 and all(np.abs(right[i] - right[2]).max() <= 2 for i in (3, 4))
     bottom = [f[band + 40 :, 60:] for f in frames]
     assert np.abs(bottom[3] - bottom[2]).max() > 0  # "ended" is written under it
     bad = run_script("report.py", "--animate", f"x={tmp_path / 'missing.mp4'}", "--out", str(tmp_path), cwd=str(tmp_path))
@@ -627,9 +623,8 @@ def test_the_aggregate_table_pools_each_task_over_the_shared_domains():
     others = rows("pretrained", ["hopper", "ant", "walker2d"], objective="mtm", finetune="full", multi_domain=True) + rows(
         "mlp", ["hopper", "ant", "walker2d"], seeds=range(1, 21)
     )
-    assert (
-        report.aggregate_table(others + [r for r in bert if r["domain"] == "hopper"], 200, 0) == ""
-    )  # hopper alone is shared
+    # hopper alone is shared
+    assert report.aggregate_table(others + [r for r in bert if r["domain"] == "hopper"], 200, 0) == ""
     md = report.aggregate_table(others + bert, 200, 0)
     lines = {
         (c[0], c[1]): c[2:]
@@ -762,9 +757,8 @@ def test_embedding_diagnostics_and_the_budget_curve_on_a_tiny_checkpoint(tmp_pat
         scores = json.load(open(tmp_path / "bc" / f"bc{epochs}" / "scores.json"))
         scores["scores"][0]["held_out_mse"] = 0.1 if epochs == 4 else 0.099
         json.dump(scores, open(tmp_path / "bc" / f"bc{epochs}" / "scores.json", "w"))
-    other = (
-        tmp_path / "runs" / "all__study-c-bert-multi-e8__1__2" / "checkpoint.pt"
-    )  # another domain's BC on the 8-epoch model: not on the curve
+    # another domain's BC on the 8-epoch model: not on the curve
+    other = tmp_path / "runs" / "all__study-c-bert-multi-e8__1__2" / "checkpoint.pt"
     write_run(
         tmp_path / "bc",
         "a-halfcheetah",

@@ -68,9 +68,8 @@ def test_dry_run_lists_and_skips(tmp_path):
         and "downstream_bc hopper: random" not in default
     )
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
-    assert all(
-        st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report"
-    )  # every step writes where the study looks
+    # every step writes where the study looks
+    assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")
     cmds = {st.name: st.command for st in steps}
     assert (
         flag(cmds["pretrain c-bert budget 4 epochs"], "--epochs") == "4"
@@ -110,9 +109,8 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert steps["downstream_bc hopper: c-bert (all, full)"][1] == "done"
     assert str(done / "checkpoint.pt") in steps["downstream_bc hopper: c-bert (all, probe)"][0]
     assert steps["downstream_bc hopper: mlp"][1] == "todo" and "--checkpoint" not in steps["downstream_bc hopper: mlp"][0]
-    started = fake_run(
-        runs, "hopper__study-bc-mlp__mlp__1__125", cmds["downstream_bc hopper: mlp"]
-    )  # started and did not finish: resumed
+    # started and did not finish: resumed
+    started = fake_run(runs, "hopper__study-bc-mlp__mlp__1__125", cmds["downstream_bc hopper: mlp"])
     cmd, state = {st.name: (st.command, st.state) for st in study.plan(args)}["downstream_bc hopper: mlp"]
     assert state == "partial" and cmd[-2:] == ["--resume", str(started)]
     mlp = cmds["downstream_bc hopper: mlp"]
@@ -134,9 +132,8 @@ def test_dry_run_lists_and_skips(tmp_path):
         sensor["sensor mean hopper: c-bert (all, full)"].state == "blocked"
         and "not in this checkout" in sensor["sensor mean hopper: c-bert (all, full)"].note
     )
-    assert (
-        "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor
-    )  # no MASK token per sensor there
+    # no MASK token per sensor there
+    assert "sensor mask hopper: mtm (all, full)" not in sensor and "sensor mask hopper: mlp" not in sensor
     again = {
         st.name: st for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper", rerun_for_policies=True))
     }  # a new run for its policies
@@ -209,13 +206,11 @@ def test_dry_run_lists_and_skips(tmp_path):
     for e in evaluated:
         shutil.rmtree(e)
     last = cmds["downstream_bc hopper: c-bert (all, last-layer)"]
-    fake_run(
-        runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"}
-    )  # one seed of three done
+    # one seed of three done
+    fake_run(runs, "hopper__study-bc-c-bert-all-e4-last-layer__c-bert-last-layer__1__127", last, **{"seed1.json": "{}"})
     budget_run = fake_pretrain(runs, cmds["pretrain c-bert budget"], 2500, 2500, stamp=128)
-    assert (
-        steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"
-    )  # planned before the run existed
+    # planned before the run existed
+    assert steps["zero-shot c-bert budget step 1000"][0][3] == "<study-budget-c-bert checkpoint_1000>"
     assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -249,13 +244,11 @@ def test_a_step_run_again_for_its_policies_stays_done_on_its_finished_run_until_
     )
     plan = lambda a: {st.name: st for st in study.plan(a)}  # noqa: E731
     cmd = plan(args)["downstream_bc hopper: mlp"].command
-    first = fake_run(
-        runs, "hopper__study-bc-mlp__mlp__1__100", cmd, **{"scores.json": "{}"}
-    )  # finished, its policies not kept
+    # finished, its policies not kept
+    first = fake_run(runs, "hopper__study-bc-mlp__mlp__1__100", cmd, **{"scores.json": "{}"})
     assert plan(again)["downstream_bc hopper: mlp"].state == "todo" and plan(again)["downstream_bc hopper: mlp"].run is None
-    newer = fake_run(
-        runs, "hopper__study-bc-mlp__mlp__1__101", cmd, **{"seed1.json": "{}"}
-    )  # the run again, cut off after one seed
+    # the run again, cut off after one seed
+    newer = fake_run(runs, "hopper__study-bc-mlp__mlp__1__101", cmd, **{"seed1.json": "{}"})
     steps = plan(args)  # the finished run still counts: the report reads it, its sensor evaluations wait for policies
     assert steps["downstream_bc hopper: mlp"].state == "done" and steps["downstream_bc hopper: mlp"].run == str(first)
     assert (
@@ -305,19 +298,10 @@ def test_other_scales_count_none_of_the_demo_runs_and_write_elsewhere(tmp_path):
 
 
 def test_commands_and_recorded_configs_compare_as_values():
-    cmd = [
-        "python",
-        "downstream_bc.py",
-        "--num-steps",
-        "6000",
-        "--adam-betas",
-        "0.9",
-        "0.95",
-        "--no-sensor-failure",
-        "--save-model",
-        "--checkpoint",
-        "./study_runs/x/checkpoint.pt",
-    ]
+    cmd = (
+        "python downstream_bc.py --num-steps 6000 --adam-betas 0.9 0.95 --no-sensor-failure --save-model --checkpoint "
+        "./study_runs/x/checkpoint.pt"
+    ).split()
     want = study.command_args(cmd)
     assert (
         want["num_steps"] == "6000"
@@ -385,18 +369,7 @@ def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
     assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
 
 
-SMOKE = [
-    "--scale",
-    "smoke",
-    "--objectives",
-    "c-gpt,mtm",
-    "--tasks",
-    "pretrain,zeroshot",
-    "--domains",
-    "hopper",
-    "--poll-seconds",
-    "0.5",
-]
+SMOKE = "--scale smoke --objectives c-gpt,mtm --tasks pretrain,zeroshot --domains hopper --poll-seconds 0.5".split()
 # the smoke scale writes in study_runs_smoke/, not the scripts' own runs/: every step must write where the study looks
 
 
@@ -457,9 +430,8 @@ def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data
             tasks="pretrain,zeroshot",
         )
     )
-    fake_pretrain(
-        tmp_path / "study_runs_smoke", cmd["pretrain c-gpt on all"], 4, 10
-    )  # a partial pre-training whose checkpoint cannot be read
+    # a partial pre-training whose checkpoint cannot be read
+    fake_pretrain(tmp_path / "study_runs_smoke", cmd["pretrain c-gpt on all"], 4, 10)
     proc = run_script("study.py", *SMOKE, "--data-dir", str(synthetic_data), "--launcher", "submitit", cwd=tmp_path)
     assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = proc.stdout
@@ -495,9 +467,8 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
     while not (tmp_path / "ready").exists() and time.time() < deadline:  # the child is in its sleep, however slow its start
         time.sleep(0.05)
     resubmission = job.checkpoint()
-    assert (
-        job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"
-    )  # it saved, as a pre-training does on Ctrl-C
+    # it saved, as a pre-training does on Ctrl-C
+    assert job._proc.returncode == 130 and (tmp_path / "saved").read_text() == "checkpoint"
     again = resubmission.function
     assert isinstance(again, study_submitit.StepJob) and again.name == job.name and again._proc is None
     assert pickle.loads(pickle.dumps(job)).name == job.name  # the running process does not travel with the job
@@ -525,16 +496,13 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
         and flag(probe, "--num-steps") == "20000"
         and flag(full, "--num-steps") == str(study.BC_STEPS)
     )
-    assert (
-        flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full
-    )  # all 16 settings
-    assert (
-        full[-len(study.BC_RECIPE) - 2 : -2] == study.BC_RECIPE and "--lr-schedule" not in mlp
-    )  # one recipe for the transformers; the MLP keeps its own
+    # all 16 settings
+    assert flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full
+    # one recipe for the transformers; the MLP keeps its own
+    assert full[-len(study.BC_RECIPE) - 2 : -2] == study.BC_RECIPE and "--lr-schedule" not in mlp
     assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "20000"  # the random-feature probe trains like a probe
-    assert (
-        "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo
-    )  # not at demo scale
+    # not at demo scale
+    assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo
     paper = {
         st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))
     }
@@ -733,9 +701,8 @@ def test_the_curve_goes_on_to_32_epochs_and_its_first_flat_budget_is_the_studys(
     runs = tmp_path / "runs"
     args = study.Args(runs_dir=str(runs), domains="hopper", tasks="pretrain,pretrain-budget,bc")
     epochs = lambda name: flag(commands(args)[name], "--epochs")  # noqa: E731
-    assert (
-        epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16"
-    )  # nothing measured: the largest the curve runs
+    # nothing measured: the largest the curve runs
+    assert epochs("pretrain c-bert on all") == epochs("pretrain mtm on all") == "16"
     assert [n for n in commands(args) if n.startswith("pretrain c-bert budget")] == [
         "pretrain c-bert budget 4 epochs",
         "pretrain c-bert budget 8 epochs",
@@ -774,9 +741,8 @@ def test_the_curve_goes_on_to_32_epochs_and_its_first_flat_budget_is_the_studys(
     bc(8, pretrain(8, 3.50, 3), 0.095, 1, 4)
     assert epochs("pretrain c-bert on all") == "16" and study.curve_flat(args, 4, 8) is False
     steps = {st.name: st for st in study.plan(args)}
-    assert (
-        steps["downstream_bc hopper budget 4 epochs: c-bert (all, full)"].state == "done"
-    )  # recognised by what it ran: the study's run holds seed 1
+    # recognised by what it ran: the study's run holds seed 1
+    assert steps["downstream_bc hopper budget 4 epochs: c-bert (all, full)"].state == "done"
     sixteen = pretrain(16, 3.45, 5)  # -1.4%: CE alone cannot rule it flat; BC is not there, so the answer waits
     assert study.curve_flat(args, 8, 16) is None and "pretrain c-bert budget 32 epochs" not in commands(args)
     (sixteen / "metrics.jsonl").write_text(json.dumps({"step": 100, "val/loss": 3.40}) + "\n")  # -2.9%
@@ -803,9 +769,8 @@ def test_a_domain_whose_budget_check_says_double_trains_its_transformers_twice_t
     args = study.Args(runs_dir=str(runs), domains="hopper,halfcheetah", tasks="pretrain,bc,bc-budget,sensor-protocol")
     first = commands(args)
     steps = lambda plan, name: flag(plan[name], "--num-steps")  # noqa: E731
-    assert steps(first, "downstream_bc halfcheetah: c-bert (all, full)") == str(
-        study.BC_STEPS
-    )  # nothing measured: the study's steps
+    # nothing measured: the study's steps
+    assert steps(first, "downstream_bc halfcheetah: c-bert (all, full)") == str(study.BC_STEPS)
 
     def seed1(name, held_out, stamp, finished):  # a run of that step whose seed 1 is measured
         cmd = first[name]
@@ -829,9 +794,8 @@ def test_a_domain_whose_budget_check_says_double_trains_its_transformers_twice_t
         )
 
     seed1("downstream_bc halfcheetah: c-bert (all, full)", 0.100, 1, finished=False)  # seeds 2-3 not run: its seed 1 is enough
-    check = seed1(
-        "downstream_bc halfcheetah budget: c-bert (all, full)", 0.096, 2, finished=True
-    )  # -4%: the study's steps stand
+    # -4%: the study's steps stand
+    check = seed1("downstream_bc halfcheetah budget: c-bert (all, full)", 0.096, 2, finished=True)
     checkpoint = flag(first["downstream_bc halfcheetah: c-bert (all, full)"], "--checkpoint")
     assert [study.bc_held_out(str(runs), checkpoint, "halfcheetah", n) for n in (study.BC_STEPS, 2 * study.BC_STEPS)] == [
         0.100,
@@ -852,9 +816,8 @@ def test_a_domain_whose_budget_check_says_double_trains_its_transformers_twice_t
         assert flag(plan[name].command, "--num-steps") == str(2 * study.BC_STEPS), name
         assert flag(plan[name].command, "--val-interval") == str(study.BC_STEPS // 15), name
     assert plan["downstream_bc halfcheetah: c-bert (all, full)"].state == "todo"  # the 6000-step run is not this step's
-    assert (
-        flag(plan["downstream_bc halfcheetah: mlp"].command, "--num-steps") == "20000"
-    )  # the MLP at its own budget: unchanged
+    # the MLP at its own budget: unchanged
+    assert flag(plan["downstream_bc halfcheetah: mlp"].command, "--num-steps") == "20000"
     for name in (
         "downstream_bc hopper: c-bert (all, full)",
         "downstream_bc hopper: mlp at the transformers' budget",

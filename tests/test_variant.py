@@ -1,51 +1,25 @@
 """A new variant is one copied file: a copy of pasta_cgpt.py under another objective name runs downstream exactly as the original."""
 
+import glob
 import json
 import os
+import runpy
 import shutil
+import sys
 
 import pytest
+import torch
 
+import common
 from conftest import ROOT, run_script
 
-TINY = [
-    "--n-layer",
-    "1",
-    "--n-head",
-    "2",
-    "--n-embd",
-    "32",
-    "--batch-size",
-    "16",
-    "--eval-interval",
-    "5",
-    "--eval-batches",
-    "2",
-    "--epochs",
-    "0.3",
-    "--wandb-mode",
-    "disabled",
-]
-BC = [
-    "--domain",
-    "hopper",
-    "--num-steps",
-    "6",
-    "--batch-size",
-    "8",
-    "--seeds",
-    "1",
-    "--num-eval-envs",
-    "2",
-    "--episode-length",
-    "20",
-    "--val-interval",
-    "3",
-    "--bootstrap-reps",
-    "50",
-    "--wandb-mode",
-    "disabled",
-]  # the evaluation batch of every downstream test (conftest.FAST): compiled once a session
+TINY = (
+    "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 16 --eval-interval 5 --eval-batches 2 --epochs 0.3 --wandb-mode disabled"
+).split()
+BC = (
+    "--domain hopper --num-steps 6 --batch-size 8 --seeds 1 --num-eval-envs 2 --episode-length 20 --val-interval 3 "
+    "--bootstrap-reps 50 --wandb-mode disabled"
+).split()  # the evaluation batch of every downstream test (conftest.FAST): compiled once a session
 
 
 @pytest.mark.slow
@@ -108,9 +82,8 @@ def test_a_copied_cgpt_under_a_new_name_runs_causally_downstream(synthetic_data,
 
 @pytest.mark.slow
 def test_the_study_plans_a_copied_script(tmp_path):
-    repo = (
-        tmp_path / "repo"
-    )  # a copy of the scripts, so that the copy below is never seen by a study another test runs in ROOT
+    # a copy of the scripts, so that the copy below is never seen by a study another test runs in ROOT
+    repo = tmp_path / "repo"
     repo.mkdir()
     for name in os.listdir(ROOT):
         if name.endswith(".py"):
@@ -126,8 +99,44 @@ def test_the_study_plans_a_copied_script(tmp_path):
     for step in ("pretrain zz-gpt on all", "zero-shot zz-gpt (all)", "downstream_bc hopper: zz-gpt (all, full)"):
         assert step in proc.stdout, proc.stdout
     assert "pasta_zz_test_variant.py --domains all" in proc.stdout
-    shutil.copy(
-        repo / "pasta_zz_test_variant.py", repo / "pasta_zz_test_variant2.py"
-    )  # two scripts, one objective: a clear error
+    # two scripts, one objective: a clear error
+    shutil.copy(repo / "pasta_zz_test_variant.py", repo / "pasta_zz_test_variant2.py")
     proc = run_script(repo / "study.py", "--dry-run", "--objectives", "zz-gpt", cwd=tmp_path)
     assert proc.returncode != 0 and "both pre-train objective 'zz-gpt'" in proc.stderr
+
+
+def test_the_pretraining_scripts_differ_only_above_their_training_section():
+    """Below `# --- training` the six scripts are one text: TOKENIZATION picks the model and ATTENTION the attention, so a copy
+    that changes a constant changes what the shared code does."""
+    scripts = sorted(glob.glob(os.path.join(ROOT, "pasta_*.py")))
+    assert len(scripts) >= 6
+    sections = {os.path.basename(p): open(p).read().split("# " + "-" * 94 + " training", 1) for p in scripts}
+    assert all(len(parts) == 2 for parts in sections.values()), [name for name, parts in sections.items() if len(parts) != 2]
+    reference = sections["pasta_cbert.py"][1]
+    assert [name for name, parts in sections.items() if parts[1] != reference] == []
+
+
+@pytest.mark.parametrize("attention", ["causal", "bidirectional"])
+def test_a_copy_with_another_attention_trains_with_it(attention, synthetic_data, tmp_path, monkeypatch):
+    """pasta_cbert.py copied with ATTENTION changed: every forward pass of its training and validation runs that attention."""
+    source = open(os.path.join(ROOT, "pasta_cbert.py")).read()
+    line = 'OBJECTIVE, TOKENIZATION, ATTENTION = "c-bert", "component", "bidirectional"'
+    assert source.count(line) == 1
+    copy = tmp_path / "pasta_mybert.py"
+    copy.write_text(source.replace(line, line.replace('"bidirectional"', f'"{attention}"')))
+    seen = []
+    forward = common.SelfAttention.forward
+
+    def spy(self, x, attn_mask, causal, rope, query=None):
+        seen.append(causal)
+        return forward(self, x, attn_mask, causal, rope, query)
+
+    monkeypatch.setattr(common.SelfAttention, "forward", spy)
+    argv = "--domains hopper --n-layer 1 --n-head 2 --n-embd 32 --batch-size 8 --steps 3 --eval-interval 2 --eval-batches 1 --wandb-mode disabled"
+    monkeypatch.setattr(
+        sys, "argv", [str(copy), *argv.split(), "--data-dir", str(synthetic_data), "--runs-dir", str(tmp_path)]
+    )
+    runpy.run_path(str(copy), run_name="__main__")
+    assert len(seen) > 3 and set(seen) == {attention == "causal"}
+    (ckpt,) = tmp_path.glob("hopper__pasta_mybert__*/checkpoint.pt")
+    assert torch.load(ckpt, weights_only=False)["attention"] == attention

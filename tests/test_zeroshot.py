@@ -12,22 +12,7 @@ import common
 import zeroshot_eval as Z
 from conftest import run_script
 
-TINY = [
-    "--n-layer",
-    "1",
-    "--n-head",
-    "2",
-    "--n-embd",
-    "32",
-    "--batch-size",
-    "16",
-    "--eval-interval",
-    "5",
-    "--eval-batches",
-    "2",
-    "--wandb-mode",
-    "disabled",
-]
+TINY = "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 16 --eval-interval 5 --eval-batches 2 --wandb-mode disabled".split()
 
 
 def episodes(domain, count=40, length=12, seed=0):
@@ -81,9 +66,8 @@ def test_visible_set(level, task, form, hidden, visible):
     domain = "hopper"
     spec = common.DOMAINS[domain]
     torch.manual_seed(0)
-    cfg = common.TransformerConfig(
-        n_layer=2, n_head=2, n_embd=32, modality_head_dim=64
-    )  # wide heads: a random model's argmax varies more
+    # wide heads: a random model's argmax varies more
+    cfg = common.TransformerConfig(n_layer=2, n_head=2, n_embd=32, modality_head_dim=64)
     model = (common.ModalityTransformer(cfg, [domain]) if level == "modality" else common.Transformer(cfg)).eval()
     with torch.no_grad():  # large random weights, so that the argmax reacts to any input it sees
         for p in model.parameters():
