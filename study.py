@@ -88,20 +88,20 @@ class Args:
     repository), study_runs_<scale> for the other scales, so that scales never share a run"""
     report_dir: str | None = None
     """where the report goes; default: report (demo scale), report_<scale> for the other scales"""
-    objectives: str = "c-gpt,c-bert,mtm"
-    """pre-training objectives to include, comma-separated (the paper's c-gpt, c-bert, c-mtm, c-smart, mtm, smart, or the OBJECTIVE of any other
-    pasta_*.py beside study.py), or all (default: the three the study fine-tunes: component level causal and bidirectional, modality level)"""
+    objectives: str = "c-gpt,c-bert,c-mtm,c-smart,mtm,smart"
+    """pre-training objectives to include, comma-separated (the paper's six, the default, or the OBJECTIVE of any other pasta_*.py beside
+    study.py), or all (every pasta_*.py beside study.py)"""
     tasks: str = "pretrain,pretrain-budget,zeroshot,mlp-tuning,bc,td3bc,bc-budget,sensor-protocol"
     """parts of the study to include (the report always runs last). pretrain-budget: the pre-training budget curve, C-BERT pre-trained at each of
     the scale's `curve` epochs (the last only if the two before it are not flat), each evaluated zero-shot and fully fine-tuned (BC, seed 1);
     mlp-tuning: the raw MLP at 2 and 3 hidden layers of 256, 5 seeds, the standard task (its depth per domain: `MLP_LAYERS`);
     bc: C-BERT fully fine-tuned, last-layer and probed, no pre-training, every other objective fully fine-tuned, the raw MLP (at its own budget
     and at the transformers'); td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training, one seed at twice the
-    study's BC steps (is the study's budget flat?); sensor-protocol: each saved BC policy evaluated with its failed sensor reading the
-    dataset mean, and MASK at the component level (`--load-model`; 'blocked' where the policies are not in the checkout). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
+    study's BC steps (is the study's budget flat?); sensor-protocol: the saved BC policies (C-BERT's, MTM's and the MLP's on every domain,
+    every policy of the detail domains) evaluated with the failed sensor reading the dataset mean, and MASK at the component level
+    (`--load-model`; 'blocked' where the policies are not in the checkout). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
     steps: how the study's recipe was chosen, docs/results-history.md), budget (one longer C-GPT and C-BERT pre-training each, its kept checkpoints
-    evaluated zero-shot), single-domain (C-BERT pre-trained on each downstream domain alone, fully fine-tuned: Table 2), controls (a probe
-    on C-BERT's architecture with random weights)"""
+    evaluated zero-shot), single-domain (C-BERT pre-trained on each downstream domain alone, fully fine-tuned: Table 2)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
     rerun_for_policies: bool = False
@@ -133,293 +133,107 @@ class Args:
     """resources of the report job"""
 
 
-STANDARD_RECIPE = (
-    "--lr-schedule cosine --warmup-fraction 0.05 --grad-clip 1.0 --weight-decay 0.01 --adam-betas 0.9 0.95"
-).split()
-RECIPES = {  # BC fine-tuning recipes compared at equal steps: the paper's constant Adam, then a warm-up + cosine schedule, alone and with more
-    "constant": [],
-    "cosine": STANDARD_RECIPE,
-    "cosine-head-lr": STANDARD_RECIPE + ["--head-lr", "1e-3"],
-    "cosine-dropout": STANDARD_RECIPE + ["--dropout", "0.1"],
-    "cosine-mask-past-actions": STANDARD_RECIPE
-    + ["--past-actions", "mask"],  # the remedy for the own-action gap: no past action is read
-}
-
-BC_RECIPE = RECIPES[
-    "cosine"
-]  # the study's BC recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"); the MLP keeps the paper's
+# downstream_bc.py's defaults are the study's recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"):
+# warm-up + cosine, AdamW 0.01, betas (0.9, 0.95), clip 1.0; the raw MLP keeps the paper's constant Adam, PAPER_RECIPE
+PAPER_RECIPE = "--lr-schedule constant --weight-decay 0 --adam-betas 0.9 0.999 --grad-clip 0".split()
+RECIPES = {
+    "constant": PAPER_RECIPE,
+    "cosine": [],
+    "cosine-mask-past-actions": ["--past-actions", "mask"],
+}  # compared at equal steps
 MLP_TUNING = (
     2,
     3,
 )  # hidden layers of 256 the raw MLP is tried with on each domain (the paper tuned its MLP per domain and task)
-MLP_LAYERS = {
-    "hopper": 3,
-    "halfcheetah": 3,
-    "walker2d": 2,
-    "ant": 3,
-}  # domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
-BC_STEPS = 6000  # the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000); bc-budget checks them against twice as many
+# domain -> the depth the tuning chose (docs/implementation-notes.md, "The raw MLP"); a domain not here: the script's 3
+MLP_LAYERS = {"hopper": 3, "halfcheetah": 3, "walker2d": 2, "ant": 3}
+# the demo study's BC steps (batch 64) for a transformer that trains (docs/results.md: C-BERT full hops at 6000, not at 3000),
+# downstream_bc.py's default; bc-budget checks them against twice as many
+BC_STEPS = 6000
+# options the downstream scripts no longer have, at the value their code now fixes: a run recorded with another is not the plan's
+REMOVED_OPTIONS = {"head_lr": None, "dropout": 0.0, "mlp_input": "raw", "warmup_fraction": 0.05, "num_sensors": 11}
+REMOVED_OPTIONS |= {"gravities": [0.1, 0.25, 4.0, 10.0], "head_hidden": 512, "mlp_hidden": 256, "critic_hidden": 256}
+REMOVED_OPTIONS |= {"tau": 0.005, "policy_noise": 0.2, "noise_clip": 0.5, "policy_freq": 2, "alpha": 2.5}
 
+
+def flags(text: str) -> list:
+    return text.split()
+
+
+MLP = PAPER_RECIPE + flags(
+    "--num-steps 20000 --batch-size 256 --val-interval 1000 --val-samples 2048"
+)  # the raw MLP's own recipe
+STANDARD = flags("--no-sensor-failure --no-dynamics-change")  # the standard task only
 BUDGETS = {
     "demo": {
-        "pretrain": [
-            "--epochs",
-            "4",
-        ],  # --epochs: replaced by the budget curve's verdict (study_epochs) wherever a scale has a curve
-        "zeroshot": ["--num-samples", "64"],
+        "pretrain": flags(
+            "--epochs 4"
+        ),  # --epochs: replaced by the budget curve's verdict (study_epochs) where a scale has a curve
+        "zeroshot": flags("--num-samples 64"),
         "budget": (2500, 500),
         "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
-            "bc mlp": [
-                "--num-steps",
-                "20000",
-                "--batch-size",
-                "256",
-                "--seeds",
-                "20",
-                "--num-eval-envs",
-                "16",
-                "--val-interval",
-                "1000",
-                "--save-model",
-            ],
-            "bc probe": [
-                "--num-steps",
-                "20000",
-                "--batch-size",
-                "256",
-                "--seeds",
-                "3",
-                "--num-eval-envs",
-                "16",
-                "--val-interval",
-                "1000",
-                "--val-samples",
-                "512",
-                "--save-model",
-                *BC_RECIPE,
-            ],
-            "bc trained": [
-                "--num-steps",
-                str(BC_STEPS),
-                "--batch-size",
-                "64",
-                "--seeds",
-                "3",
-                "--num-eval-envs",
-                "16",
-                "--val-interval",
-                str(BC_STEPS // 30),
-                "--val-samples",
-                "512",
-                "--save-model",
-                *BC_RECIPE,
-            ],
-            "bc mlp tuning": [
-                "--num-steps",
-                "20000",
-                "--batch-size",
-                "256",
-                "--seeds",
-                "5",
-                "--num-eval-envs",
-                "16",
-                "--val-interval",
-                "1000",
-                "--no-sensor-failure",
-                "--no-dynamics-change",
-            ],  # the MLP's budget, 5 seeds, the standard task
-            "bc mlp equal budget": [
-                "--num-steps",
-                str(BC_STEPS),
-                "--batch-size",
-                "64",
-                "--seeds",
-                "3",
-                "--num-eval-envs",
-                "16",
-                "--val-interval",
-                str(BC_STEPS // 30),
-                "--save-model",
-            ],  # the MLP's recipe at the transformers' steps and batch
-            "td3bc mlp": ["--num-steps", "20000", "--batch-size", "256", "--seeds", "3", "--num-eval-envs", "16"],
-            "td3bc trained": None,
-        },  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+            "bc mlp": MLP + flags("--seeds 20 --save-model"),
+            "bc probe": flags("--num-steps 20000 --batch-size 256 --val-interval 1000 --save-model"),
+            "bc trained": flags("--save-model"),  # the script's defaults: 6000 x 64, 3 seeds, 16 rollouts per setting
+            "bc mlp tuning": MLP + flags("--seeds 5") + STANDARD,  # the MLP's budget, 5 seeds, the standard task
+            "bc mlp equal budget": PAPER_RECIPE
+            + flags("--val-samples 2048 --save-model"),  # the MLP at the transformers' budget
+            "td3bc mlp": flags("--num-steps 20000 --batch-size 256 --val-interval 100 --val-samples 2048"),
+            "td3bc trained": None,  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+        },
         "curve": (
             4,
             8,
             16,
             32,
         ),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; the study's: study_epochs
-        "curve-bc": [
-            "--num-steps",
-            str(BC_STEPS),
-            "--batch-size",
-            "64",
-            "--seeds",
-            "1",
-            "--num-eval-envs",
-            "16",
-            "--val-interval",
-            str(BC_STEPS // 30),
-            "--val-samples",
-            "512",
-            "--save-model",
-            *BC_RECIPE,
-        ],  # "bc trained", seed 1
-        "bc-budget": [
-            "--num-steps",
-            str(2 * BC_STEPS),
-            "--batch-size",
-            "64",
-            "--seeds",
-            "1",
-            "--num-eval-envs",
-            "16",
-            "--no-sensor-failure",
-            "--no-dynamics-change",
-            "--val-interval",
-            str(BC_STEPS // 15),
-            "--val-samples",
-            "512",
-            *BC_RECIPE,
-        ],
-        "recipe": (
-            [
-                "--num-steps",
-                "1500",
-                "--batch-size",
-                "64",
-                "--seeds",
-                "3",
-                "--num-eval-envs",
-                "8",
-                "--no-sensor-failure",
-                "--no-dynamics-change",
-                "--val-interval",
-                "100",
-                "--val-samples",
-                "512",
-            ],
-            RECIPES,
-        ),
+        "curve-bc": flags("--seeds 1 --save-model"),  # "bc trained", seed 1
+        "bc-budget": flags(f"--num-steps {2 * BC_STEPS} --seeds 1 --val-interval {BC_STEPS // 15}") + STANDARD,
+        "recipe": (flags("--num-steps 1500 --num-eval-envs 8 --val-interval 100") + STANDARD, RECIPES),
     },
-    "paper": {
-        "pretrain": ["--n-layer", "10", "--n-embd", "256", "--batch-size", "4096", "--epochs", "3"],
-        "zeroshot": ["--num-samples", "2048"],
+    "paper": {  # the paper's budgets, and its BC recipe (constant Adam) for every policy
+        "pretrain": flags("--n-layer 10 --n-embd 256 --batch-size 4096 --epochs 3"),
+        "zeroshot": flags("--num-samples 2048"),
         "budget": (100000, 10000),
         "downstream": {
-            f"{s} {p}": ["--num-eval-envs", "256", "--seeds", "5", "--batch-size", "1024", "--num-steps", n]
+            f"{s} {p}": (PAPER_RECIPE if s == "bc" else [])
+            + flags(f"--num-eval-envs 256 --seeds 5 --batch-size 1024 --num-steps {n}")
             for s, n in (("bc", "80000"), ("td3bc", "140000"))
             for p in ("mlp", "probe", "trained")
         },
-        "bc-budget": [
-            "--num-steps",
-            "160000",
-            "--batch-size",
-            "1024",
-            "--seeds",
-            "1",
-            "--num-eval-envs",
-            "256",
-            "--no-sensor-failure",
-            "--no-dynamics-change",
-            "--val-interval",
-            "2000",
-        ],  # twice the paper's BC steps
+        "bc-budget": PAPER_RECIPE
+        + flags("--num-steps 160000 --batch-size 1024 --seeds 1 --num-eval-envs 256 --val-interval 2000")
+        + STANDARD,  # twice the paper's BC steps
         "recipe": None,
         "curve": None,
     },  # None: not run (the paper's BC recipe is given; its pre-training budget too)
     "smoke": {
-        "pretrain": [
-            "--n-layer",
-            "1",
-            "--n-head",
-            "2",
-            "--n-embd",
-            "32",
-            "--batch-size",
-            "8",
-            "--eval-batches",
-            "1",
-            "--epochs",
-            "0.05",
-            "--wandb-mode",
-            "disabled",
-        ],
-        "zeroshot": ["--num-samples", "8", "--wandb-mode", "disabled"],
+        "pretrain": flags(
+            "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 8 --eval-batches 1 --epochs 0.05 --wandb-mode disabled"
+        ),
+        "zeroshot": flags("--num-samples 8 --wandb-mode disabled"),
         "budget": (4, 2),
         "downstream": {
-            f"{s} {p}": [
-                "--num-steps",
-                "5",
-                "--batch-size",
-                "8",
-                "--num-eval-envs",
-                "2",
-                "--seeds",
-                "2",
-                "--episode-length",
-                "20",
-                "--wandb-mode",
-                "disabled",
-            ]
+            f"{s} {p}": flags(
+                "--num-steps 5 --batch-size 8 --num-eval-envs 2 --seeds 2 --episode-length 20 --wandb-mode disabled"
+            )
             for s in ("bc", "td3bc")
             for p in ("mlp", "probe", "trained")
         },
-        "bc-budget": [
-            "--num-steps",
-            "10",
-            "--batch-size",
-            "8",
-            "--seeds",
-            "1",
-            "--num-eval-envs",
-            "1",
-            "--episode-length",
-            "20",
-            "--no-sensor-failure",
-            "--no-dynamics-change",
-            "--val-interval",
-            "2",
-            "--wandb-mode",
-            "disabled",
-        ],
+        "bc-budget": flags("--num-steps 10 --batch-size 8 --seeds 1 --num-eval-envs 1 --episode-length 20 --val-interval 2")
+        + STANDARD
+        + flags("--wandb-mode disabled"),
         "recipe": (
-            [
-                "--num-steps",
-                "6",
-                "--batch-size",
-                "8",
-                "--seeds",
-                "1",
-                "--num-eval-envs",
-                "1",
-                "--episode-length",
-                "20",
-                "--no-sensor-failure",
-                "--no-dynamics-change",
-                "--val-interval",
-                "2",
-                "--wandb-mode",
-                "disabled",
-            ],
+            flags(
+                "--num-steps 6 --batch-size 8 --seeds 1 --num-eval-envs 1 --episode-length 20 --val-interval 2 --wandb-mode disabled"
+            )
+            + STANDARD,
             {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")},
         ),
         "curve": (0.025, 0.05),
-        "curve-bc": [
-            "--num-steps",
-            "5",
-            "--batch-size",
-            "8",
-            "--num-eval-envs",
-            "1",
-            "--seeds",
-            "1",
-            "--episode-length",
-            "20",
-            "--wandb-mode",
-            "disabled",
-        ],
+        "curve-bc": flags(
+            "--num-steps 5 --batch-size 8 --num-eval-envs 1 --seeds 1 --episode-length 20 --wandb-mode disabled"
+        ),
     },
 }  # budget: (steps of the longer run, steps between its kept checkpoints)
 
@@ -541,6 +355,10 @@ def first_difference(run: str, cmd: list, ignore=()):
             return f"it has no {key} (the plan asks for {want})"
         if not same(want, have):
             return f"{key} is {have} there, {want if not isinstance(want, list) else ' '.join(want)} in the plan"
+    if "downstream_" in cmd[1] and (
+        gone := [k for k, v in REMOVED_OPTIONS.items() if k in recorded and not same(v, recorded[k])]
+    ):
+        return f"{gone[0]} is {recorded[gone[0]]} there, which the script no longer offers (it is always {REMOVED_OPTIONS[gone[0]]})"
     return None
 
 
@@ -571,10 +389,10 @@ def downstream_step(run, cmd: list):
 
 def seeds_done(cmd: list) -> str:
     """' (2 of 3 seeds done)' for a partial downstream step (the seed<k>.json its run wrote), else ''."""
-    if "--seeds" not in cmd or "--resume" not in cmd or not os.path.isdir(run := cmd[cmd.index("--resume") + 1]):
+    if "downstream_" not in cmd[1] or "--resume" not in cmd or not os.path.isdir(run := cmd[cmd.index("--resume") + 1]):
         return ""
     done = glob.glob(os.path.join(run, "seed[0-9]*.json"))
-    return f" ({len(done)} of {cmd[cmd.index('--seeds') + 1]} seeds done)"
+    return f" ({len(done)} of {command_args(cmd)['seeds']} seeds done)"
 
 
 def pretrain_state(run_dir):
@@ -620,7 +438,7 @@ def curve_budgets(args: Args, b: dict) -> list:
 def study_epochs(args: Args, b: dict, budgets: list) -> str:
     """The pre-training epochs of the study, every objective's: the scale's --epochs, or where the scale has a budget curve, the curve's
     first flat budget (the first whose doubling is flat: `curve_flat`), else its last. Until the curve says so, the largest budget it runs:
-    the study's runs are planned at that budget and need not wait (demo, 2026-12-17: 4 and 8 are not flat, so 32 until 16 is measured
+    the study's runs are planned at that budget and need not wait (demo: 4 and 8 are not flat, so 32 until 16 is measured
     against it; should 16 prove flat, the study's budget becomes 16 and its 32-epoch runs a point of the curve). `budgets`: `curve_budgets`."""
     if not budgets:
         return b["pretrain"][b["pretrain"].index("--epochs") + 1]
@@ -676,7 +494,9 @@ def bc_held_out(runs_dir: str, checkpoint: str, domain: str, num_steps: int = BC
             and a.get("num_steps") == num_steps
             and not a.get("load_model")
         ):
-            errors = [s["held_out_mse"] for s in record["scores"] if s["seed"] == 1 and s.get("held_out_mse") is not None]
+            errors = [
+                s["held_out_mse"] for s in record.get("scores", []) if s["seed"] == 1 and s.get("held_out_mse") is not None
+            ]
             if errors:
                 return errors[0]
     return None
@@ -685,10 +505,10 @@ def bc_held_out(runs_dir: str, checkpoint: str, domain: str, num_steps: int = BC
 def bc_doubled(args: Args, b: dict, domain: str, checkpoint) -> bool:
     """Does `domain`'s transformer BC take the bc-budget check's steps (twice the study's): C-BERT full, seed 1, on the study's checkpoint, ends
     with a held-out error at least 5% below the study's run at its own steps? False until both are measured, so the study's steps stand until
-    the check says otherwise (issue 40: each domain's budget is checked as hopper's was)."""
+    the check says otherwise (each domain's budget is checked as hopper's was)."""
     if not checkpoint or not b.get("bc-budget") or not b["downstream"].get("bc trained"):
         return False
-    steps = lambda flags: int(flags[flags.index("--num-steps") + 1])  # noqa: E731
+    steps = lambda flags: int(command_args([sys.executable, script("downstream_bc.py"), *flags])["num_steps"])  # noqa: E731
     short, long = (
         bc_held_out(args.runs_dir, checkpoint, domain, steps(f)) for f in (b["downstream"]["bc trained"], b["bc-budget"])
     )
@@ -699,8 +519,9 @@ def doubled(trained: list, check: list) -> list:
     """The study's transformer BC flags `trained` with the bc-budget check's --num-steps and --val-interval: a doubled domain's budget."""
     out = list(trained)
     for name in ("--num-steps", "--val-interval"):
-        if name in check and name in out:
-            out[out.index(name) + 1] = check[check.index(name) + 1]
+        if name in check:
+            out = out[: out.index(name)] + out[out.index(name) + 2 :] if name in out else out
+            out += [name, check[check.index(name) + 1]]
     return out
 
 
@@ -939,17 +760,11 @@ def plan(args: Args):
             ("downstream_bc.py", "c-bert", "all", "full", "scratch"),
             ("downstream_bc.py", None, None, "full", "mlp"),
         ]  # Table 2 (with --tasks single-domain), Figure 3b
-        # the representation control
-        jobs += [("downstream_bc.py", "c-bert", "all", "probe", "random")] if "controls" in tasks else []
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [
             ("downstream_td3bc.py", None, None, "full", "mlp")
         ]
-        if d not in detail:  # Table 1's policies only
-            jobs = [
-                j
-                for j in jobs
-                if j[4] == "mlp" or (j[1] in ("c-bert", "mtm") and j[2] == "all" and j[3] == "full" and j[4] == "none")
-            ]
+        if d not in detail:  # Table 1's and Figure 2a's policies only: every objective fully fine-tuned, the raw MLP
+            jobs = [j for j in jobs if j[4] == "mlp" or (j[2] == "all" and j[3] == "full" and j[4] == "none")]
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_") : -3]
             budget = b["downstream"][
@@ -994,7 +809,7 @@ def plan(args: Args):
                 f"study-bc-mlp-tuning-{layers}x256",
                 "full",
                 "mlp",
-                [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers), "--mlp-hidden", "256"],
+                [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers)],
                 None,
                 [],
             )
@@ -1080,13 +895,17 @@ def plan(args: Args):
             and "--save-model" in st.command
             and ": " in st.name
             and " budget" not in st.name.split(":")[0]
+            and (
+                st.name.split(" ")[1].rstrip(":") in detail
+                or not any(f": {o} (" in st.name for o in PRETRAIN if o not in ("c-bert", "mtm"))
+            )
         ]:
             cmd = [c for c in st.command]
             if "--resume" in cmd:
                 del cmd[cmd.index("--resume") : cmd.index("--resume") + 2]
             modality = any(SCRIPTS[o][1] == "modality" for o in PRETRAIN if f": {o} (" in st.name)
-            first = int(cmd[cmd.index("--seed") + 1]) if "--seed" in cmd else 1
-            seeds = range(first, first + int(cmd[cmd.index("--seeds") + 1]))
+            planned = command_args(cmd)
+            seeds = range(int(planned["seed"]), int(planned["seed"]) + int(planned["seeds"]))
             # every seed's, as --load-model needs
             policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)
             values = [
@@ -1246,7 +1065,6 @@ if __name__ == "__main__":
         "recipe",
         "budget",
         "single-domain",
-        "controls",
     )
     if unknown := [t for t in args.tasks.split(",") if t not in valid]:
         raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")

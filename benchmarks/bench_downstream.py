@@ -39,7 +39,7 @@ keep = D.sensor_mask(np.repeat([i for _, _, _, i in settings], N), spec.obs_dim)
 E = len(keep)
 torch.manual_seed(0)
 encoder = common.Transformer(common.TransformerConfig(n_layer=cli.n_layer, n_head=8, n_embd=cli.n_embd)).eval()
-policy = D.Policy(encoder, args, spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False).eval()
+policy = D.Policy(encoder, spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False).eval()
 
 
 def windows(tokens, first, ends):
@@ -57,7 +57,7 @@ def counted(**kw):  # the rollout stops once every env has terminated: count the
 def time_loop():
     calls.clear()
     t = time.perf_counter()
-    D.rollout(counted, reset, step, keep, 0, cli.steps, spec, tok, windows, "cpu")
+    D.rollout(counted, (reset, step, cli.steps, spec), keep, 0, tok, windows, "cpu")
     return (time.perf_counter() - t) / len(calls)
 
 
@@ -82,7 +82,7 @@ def time_policy():
     return (time.perf_counter() - t) / cli.steps
 
 
-D.rollout(counted, reset, step, keep, 0, 3, spec, tok, windows, "cpu")  # compile and warm up
+D.rollout(counted, (reset, step, 3, spec), keep, 0, tok, windows, "cpu")  # compile and warm up
 rounds = [(time_loop(), time_env(), time_policy()) for _ in range(cli.rounds)]  # interleaved: the machine's load drifts
 for i, (lp, env, pol) in enumerate(rounds):
     print(f"round {i}: loop {lp * 1e3:.1f} ms, bare Brax step {env * 1e3:.1f} ms, bare policy forward {pol * 1e3:.1f} ms")

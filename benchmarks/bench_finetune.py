@@ -5,7 +5,8 @@ Paths, for full and last-layer fine-tuning of a component-level transformer:
   before:  the whole last block on every position, T(s) picked from the full output (the code before the query path)
   query:   the last block computes the last observed position alone (`query=`, today's code)
   compile: torch.compile of the encoder, on top of query (full fine-tuning only)
-  cached:  last-layer only: the frozen blocks' output read from a cache (`dataset_trunk`), only the last block runs
+  cached:  last-layer only: the frozen blocks' output read from a cache, only the last block runs (downstream_bc.py once had
+           this cache and dropped it for a shorter script: benchmarks/RESULTS.md, "Behaviour-cloning step")
 Each path runs `--steps` steps, interleaved over `--rounds` rounds; the best round of each counts.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_finetune.py --checkpoint runs/<run>/checkpoint.pt
@@ -34,7 +35,8 @@ cli = p.parse_args()
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
 
 if cli.checkpoint:
-    encoder, ckpt = D.load_checkpoint(cli.checkpoint)
+    ckpt = torch.load(cli.checkpoint, weights_only=False)
+    encoder = common.model_from_checkpoint(ckpt)
 else:
     torch.manual_seed(0)
     encoder, ckpt = common.Transformer(common.TransformerConfig(n_layer=4, n_head=8, n_embd=128)), None
@@ -53,7 +55,7 @@ def windows(ends):
 
 
 class Before(D.Policy):  # the previous representation: every position through the last block
-    def representation(self, window=None, features=None, trunk=None):
+    def representation(self, window=None, features=None):
         hidden = self.encoder(window["tokens"], window["components"], window["valid"], causal=self.causal)
         return hidden[torch.arange(len(hidden)), window["length"] - 1]
 
@@ -61,9 +63,7 @@ class Before(D.Policy):  # the previous representation: every position through t
 def make(kind, mode):
     enc = type(encoder)(encoder.cfg)
     enc.load_state_dict(encoder.state_dict())
-    policy = (Before if kind == "before" else D.Policy)(
-        enc, D.Args(checkpoint="x"), spec, obs.mean(0), obs.std(0) + 1e-3, causal=False
-    )
+    policy = (Before if kind == "before" else D.Policy)(enc, spec, obs.mean(0), obs.std(0) + 1e-3, causal=False)
     for q in enc.parameters():
         q.requires_grad_(mode == "full")
     for q in enc.blocks[-1].parameters():
@@ -82,7 +82,10 @@ def run(policy, opt, cached):
     t = time.perf_counter()
     for ends in ends_of_run:
         w = windows(ends)
-        out = policy(window={"valid": w["valid"], "length": w["length"]}, trunk=trunk[ends]) if cached else policy(window=w)
+        if cached:  # the last block on the cached output of the frozen ones
+            out = torch.tanh(policy.head(policy.encoder.top(trunk[ends], w["valid"], False, w["length"] - 1)))
+        else:
+            out = policy(window=w)
         loss = ((out - torch.from_numpy(act[ends.numpy()])) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -95,7 +98,9 @@ paths += [("last-layer", "before"), ("last-layer", "query"), ("last-layer", "cac
 built = {path: make("query" if path[1] == "cached" else path[1], path[0]) for path in paths}
 t0 = time.perf_counter()
 with torch.no_grad():
-    trunk = D.dataset_trunk(built[("last-layer", "cached")][0].eval(), windows, len(obs), "cpu")
+    frozen = built[("last-layer", "cached")][0].eval().encoder
+    parts = [(e, windows(e)) for e in torch.arange(len(obs)).split(256)]
+    trunk = torch.cat([frozen.trunk(w["tokens"], w["components"], w["valid"], False) for _, w in parts])
 built[("last-layer", "cached")][0].train()
 cache_s = time.perf_counter() - t0
 for path, (policy, opt) in built.items():  # warm-up: compile, allocator

@@ -219,8 +219,8 @@ TINY_PRETRAIN = (
 ).split()
 # the downstream tests' budget: every one of them evaluates the 16 settings x 2 envs for 20 steps, one compiled Brax program
 FAST = (
-    "--num-steps 6 --batch-size 8 --seeds 2 --num-eval-envs 2 --episode-length 20 --bootstrap-reps 50 --val-interval "
-    "3 --save-model --wandb-mode disabled"
+    "--num-steps 6 --batch-size 8 --seeds 2 --num-eval-envs 2 --episode-length 20 --val-interval 3 --save-model "
+    "--wandb-mode disabled"
 ).split()
 
 
@@ -269,7 +269,10 @@ def check_scores(out, seeds=(1, 2)):
         == sorted(set(range(out["args"]["val_interval"], steps + 1, out["args"]["val_interval"])) | {steps})
         for curve in out["held_out_curves"].values()
     )
-    assert {t: r["variants"] for t, r in out["iqm"].items()} == {"standard": 1, "sensor_failure": 11, "dynamics_change": 4}
+    # each task's mean over its variants and seeds
+    for task, mean in out["summary"].items():
+        assert mean == pytest.approx(np.mean([s["score"] for s in out["scores"] if s["task"] == task]))
+    assert list(out["summary"]) == ["standard", "sensor_failure", "dynamics_change"]
 
 
 def check_finetuned(run_dir, out, checkpoint):

@@ -260,7 +260,7 @@ def test_one_query_in_the_last_block_gives_that_position_of_the_full_output(caus
 
 
 def reference_forward(model, tokens, components, valid, causal):
-    """The transformer as it was written before its CPU speed-ups (issue 39): rotary tables made per layer for queries and keys apart, the
+    """The transformer as it was written before its CPU speed-ups: rotary tables made per layer for queries and keys apart, the
     half-split rotation by slices and a cat, a (B, 1, T, T) mask with the diagonal, and the plain head; the same weights."""
 
     def rotary(x):

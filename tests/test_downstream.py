@@ -35,9 +35,8 @@ def test_evaluation_settings():
 
 @pytest.fixture(scope="module")
 def hopper_env():
-    # envs 0 and 2 at gravity x1, env 1 at x4, one compiled reset / step for the module; stepped in chunks of 2 ({0, 1} and {2, a
-    # copy of 2 that fills the chunk}), so every test of it runs the chunked path
-    return D.make_eval_env(common.DOMAINS["hopper"], "spring", [1.0, 4.0, 1.0], 30, chunk=2)
+    # envs 0 and 2 at gravity x1, env 1 at x4, one compiled reset / step for the module
+    return D.make_eval_env(common.DOMAINS["hopper"], "spring", [1.0, 4.0, 1.0], 30)
 
 
 @pytest.mark.slow
@@ -51,8 +50,8 @@ def test_gravity_changes_the_trajectory_under_the_same_actions(hopper_env):
     for a in actions:
         state = step(state, jnp.repeat(a, 3, 0))
     obs = np.asarray(state.obs)
-    assert obs.shape == (3, common.DOMAINS["hopper"].obs_dim)  # the filler env's results are dropped
-    # the same gravity in two chunks: the same dynamics, each env its own gravity
+    assert obs.shape == (3, common.DOMAINS["hopper"].obs_dim)
+    # the same gravity: the same dynamics; each env its own gravity
     np.testing.assert_allclose(obs[0], obs[2], atol=1e-5)
     assert np.abs(obs[1] - obs[0]).max() > 1e-2
 
@@ -123,7 +122,7 @@ def test_the_policy_runs_on_the_live_envs_only_and_scores_as_if_on_all(hopper_en
         rows.append(len(obs))
         return torch.tanh(8.0 * obs[:, 1:4] + 1.0)
 
-    returns = D.rollout(policy, reset, step, keep, 3, H, spec, tok, None, "cpu")
+    returns, _ = D.rollout(policy, (reset, step, H, spec), keep, 3, tok, None, "cpu")
     state, total, alive, live = reset(jax.random.split(jax.random.PRNGKey(3), E)), np.zeros(E), np.ones(E), []
     for t in range(H):  # the reference: the policy on every env, each env's reward summed while it lives
         live.append(int(alive.sum()))
@@ -150,7 +149,7 @@ def test_rollout_windows_match_the_training_windows(hopper_env):
         policy.envs = ends // H
         return common.cut_windows(tokens, first, ends, "hopper", tok, 128)
 
-    D.rollout(policy, reset, step, keep, 5, H, spec, tok, windows, "cpu")
+    D.rollout(policy, (reset, step, H, spec), keep, 5, tok, windows, "cpu")
     # replay the same actions from the same start, and window the trajectory as a dataset
     state = reset(jax.random.split(jax.random.PRNGKey(5), 3))
     obs = []
@@ -190,7 +189,7 @@ def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
             obs_seen.append(obs.clone())
             return torch.zeros(len(obs), 3) + 0.1
 
-        D.rollout(policy, reset, step, keep, 7, H, spec, tok, None, "cpu", fill=fill)
+        D.rollout(policy, (reset, step, H, spec), keep, 7, tok, None, "cpu", fill=fill)
         seen[value] = torch.stack([o[:2] for o in obs_seen if len(o) == 3])  # (T, 2 envs, K) while all three live
     for t in range(len(seen["zero"])):
         assert seen["zero"][t, 1, 2] == 0.0 and seen["mean"][t, 1, 2] == mean[2]  # the failed coordinate, at every step
@@ -205,7 +204,7 @@ def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
         policy.envs = ends // H
         return common.cut_windows(tokens, first, ends, "hopper", tok, 128)
 
-    D.rollout(policy, reset, step, keep, 5, H, spec, tok, windows, "cpu", mask_failed=True)
+    D.rollout(policy, (reset, step, H, spec), keep, 5, tok, windows, "cpu", mask=True)
     last, envs = policy.seen[-1]
     for row, env in enumerate(envs.tolist()):
         states = last["kinds"][row] == common.KIND_STATE
@@ -215,39 +214,17 @@ def test_a_failed_sensor_reads_its_value_at_every_step(hopper_env):
         assert not (last["tokens"][row][states & ~failed] == tok.mask_token).any()  # no other coordinate is masked
 
 
-def test_the_mlp_on_bins_sees_the_observations_the_transformer_sees():
-    spec, tok = common.DOMAINS["hopper"], common.Tokenizer()
-    obs = torch.from_numpy(np.random.default_rng(0).normal(size=(64, spec.obs_dim)).astype(np.float32))
-    torch.manual_seed(0)
-    raw = D.Policy(
-        None, D.Args(baseline="mlp"), spec, np.zeros(spec.obs_dim), np.ones(spec.obs_dim), causal=False, tokenizer=tok
-    )
-    bins = D.Policy(
-        None,
-        D.Args(baseline="mlp", mlp_input="bins"),
-        spec,
-        np.zeros(spec.obs_dim),
-        np.ones(spec.obs_dim),
-        causal=False,
-        tokenizer=tok,
-    )
-    bins.load_state_dict(raw.state_dict())  # the same weights: only the input differs
-    seen = tok.decode(tok.encode(obs))
-    # bin centres stay in their bins
-    assert torch.equal(bins(obs=obs), raw(obs=seen)) and torch.equal(bins(obs=seen), raw(obs=seen))
-    assert (bins(obs=obs) - raw(obs=obs)).abs().max() > 1e-4
-
-
 @pytest.mark.slow
 def test_cached_representations_match_the_training_windows(tiny_checkpoint, synthetic_data):
     """Probing caches T(s) of every dataset step: row t must be the representation of the window ending at t."""
-    encoder, ckpt = D.load_checkpoint(str(tiny_checkpoint))
+    ckpt = torch.load(tiny_checkpoint, weights_only=False)
+    encoder = common.model_from_checkpoint(ckpt).eval()
     spec, tok = common.DOMAINS["hopper"], common.Tokenizer(**ckpt["tokenizer"])
     with np.load(synthetic_data / "hopper.npz") as f:
         obs, act, starts = f["observations"], f["actions"], f["episode_starts"]
     tokens = torch.from_numpy(common.step_tokens(tok, obs, act))
     first = torch.from_numpy(np.flatnonzero(starts)[np.cumsum(starts) - 1])
-    policy = D.Policy(encoder, D.Args(checkpoint=str(tiny_checkpoint)), spec, obs.mean(0), obs.std(0) + 1e-3, causal=False)
+    policy = D.Policy(encoder, spec, obs.mean(0), obs.std(0) + 1e-3, causal=False)
 
     def windows(ends):
         return common.cut_windows(tokens, first, ends, "hopper", tok, ckpt["model_config"]["context_len"])
@@ -259,14 +236,6 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
         direct = policy.representation(windows(ends))
         assert torch.allclose(features[ends], direct, atol=1e-5)
         assert torch.allclose(policy(features=features[ends]), policy(window=windows(ends)), atol=1e-5)
-    # last-layer fine-tuning caches the hidden states entering the last block: the same policy output from them
-    trunk = D.dataset_trunk(policy, windows, len(obs), "cpu", batch_size=7)
-    assert trunk.shape == (len(obs), ckpt["model_config"]["context_len"], encoder.cfg.n_embd)
-    with torch.no_grad():
-        w = windows(ends)
-        assert torch.allclose(
-            policy(trunk=trunk[ends], window={"valid": w["valid"], "length": w["length"]}), policy(window=w), atol=1e-5
-        )
 
 
 @pytest.mark.slow
@@ -275,11 +244,11 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
     [
         (["--checkpoint", "missing.pt"], "not found"),
         (["--checkpoint", "CKPT", "--domain", "walker2d"], "not in the checkpoint"),
-        (["--checkpoint", "CKPT", "--num-sensors", "12"], "out of range"),
-        (["--checkpoint", "CKPT", "--gravities", "1.0", "-4"], "must be positive"),
+        (["--checkpoint", "CKPT", "--num-steps", "0"], "must be positive"),
         (["--baseline", "none"], "--checkpoint is needed"),
-        (["--checkpoint", "CKPT", "--mlp-input", "bins"], "--mlp-input is the raw MLP's"),
         (["--baseline", "mlp", "--sensor-value", "mask"], "--sensor-value mask needs a component-level checkpoint"),
+        (["--baseline", "mlp", "--past-actions", "mask"], "--past-actions mask needs a component-level checkpoint"),
+        (["--baseline", "mlp", "--window-actions", "mean"], "--window-actions needs a transformer policy"),
         (["--checkpoint", "CKPT", "--sensor-value", "nan"], "unknown --sensor-value"),
     ],
 )
@@ -291,12 +260,8 @@ def test_bad_input(argv, message, tiny_checkpoint, synthetic_data, tmp_path):
 
 
 @pytest.mark.slow
-def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
-    """A real render (MuJoCo on EGL): one 240 x 320 RGB frame per recorded step, the hopper moving between them."""
-    import imageio
-    from brax import envs
-
-    D.renderer_check()
+def test_the_camera_films_one_distinct_frame_per_step_of_the_first_env(hopper_env):
+    """A real render (MuJoCo on EGL): one 240 x 320 RGB frame per step env 0 lives, the hopper moving between them."""
     reset, step = hopper_env
     policy = Recorder(3, 30)
     keep = D.sensor_mask(np.array([-1, -1, -1]), 11)
@@ -306,13 +271,14 @@ def test_render_video_gives_one_distinct_frame_per_step(hopper_env, tmp_path):
         policy.envs = ends // 30  # the envs the windows are of
         return common.cut_windows(history, first, ends, "hopper", tok, 128)
 
-    total, trajectories = D.rollout(policy, reset, step, keep, 5, 30, spec, tok, windows, "cpu", record=(0, 2))
-    assert set(trajectories) == {0, 2} and 0 < len(trajectories[0]) <= len(policy.seen)
-    env = envs.get_environment("hopper", backend="spring")
-    frames = D.render_video(env.sys.mj_model, trajectories[0], str(tmp_path / "v" / "standard_seed1.mp4"), fps=1 / env.dt)
-    assert frames.shape == (len(trajectories[0]), 240, 320, 3) and frames.dtype == np.uint8
+    camera, fps = D.make_camera(spec, "spring")
+    total, frames = D.rollout(policy, (reset, step, 30, spec), keep, 5, tok, windows, "cpu", camera=camera)
+    lived = sum(0 in envs.tolist() for _, envs in policy.seen)  # the steps env 0 was alive for
+    assert len(frames) == lived > 0 and fps > 0
+    assert all(f.shape == (240, 320, 3) and f.dtype == np.uint8 for f in frames)
     assert len({f.tobytes() for f in frames}) > len(frames) // 2  # the picture changes as the hopper moves
-    assert len(imageio.mimread(str(tmp_path / "v" / "standard_seed1.mp4"))) == len(frames)
+    policy = Recorder(3, 30)
+    assert D.rollout(policy, (reset, step, 30, spec), keep, 5, tok, windows, "cpu")[1] == []  # no camera, no frames
 
 
 @pytest.mark.slow

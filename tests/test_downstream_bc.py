@@ -1,5 +1,6 @@
 """downstream_bc.py end to end: the fine-tuning modes, the baselines, video, --save-model and --load-model."""
 
+import imageio
 import numpy as np
 import pytest
 import torch
@@ -22,7 +23,7 @@ def test_bc_finetune_modes(finetune, tiny_checkpoint, synthetic_data, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("baseline", ["mlp", "scratch", "random"])
+@pytest.mark.parametrize("baseline", ["mlp", "scratch"])
 def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
     argv = ["--baseline", baseline] + (["--checkpoint", str(tiny_checkpoint)] if baseline != "mlp" else [])
     run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv)
@@ -31,16 +32,17 @@ def test_bc_baselines(baseline, tiny_checkpoint, synthetic_data, tmp_path):
     # the two reference policies, scored on every setting
     assert set(out["references"]) == {"zero_action", "dataset_mean_action"}
     assert all(len(v) == 16 and all(np.isfinite(x["score"]) for x in v.values()) for v in out["references"].values())
-    if baseline == "random":  # one random draw, frozen: the same weights in both seeds, not the checkpoint's
+    if baseline == "scratch":  # random weights, one draw per seed, then trained: neither the checkpoint's nor each other's
         a, b = (torch.load(run_dir / f"policy_seed{s}.pt") for s in (1, 2))
         before = torch.load(tiny_checkpoint, weights_only=False)["model"]
-        assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("encoder."))
         assert not torch.equal(a["encoder.blocks.0.attn.qkv.weight"], before["blocks.0.attn.qkv.weight"])
-        assert not torch.equal(a["head.0.weight"], b["head.0.weight"])  # the heads train, one per seed
+        assert not torch.equal(a["encoder.blocks.0.attn.qkv.weight"], b["encoder.blocks.0.attn.qkv.weight"])
 
 
 @pytest.mark.slow
-def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data, tmp_path):
+def test_capture_video_save_model_load_model_and_window_actions(tiny_checkpoint, synthetic_data, tmp_path):
+    """--capture-video films each seed's first standard episode; --load-model scores the saved policies again, the same episodes;
+    --window-actions scores them once more with another policy's actions (the saved raw MLP's) as their past actions."""
     argv = [
         "--checkpoint",
         str(tiny_checkpoint),
@@ -48,34 +50,30 @@ def test_capture_video_save_model_and_load_model(tiny_checkpoint, synthetic_data
         "full",
         "--seeds",
         "1",
-    ]  # every setting: the session's one compiled evaluation
-    run_dir, out = run_downstream(
-        "downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video", "--video-settings", "standard", "sensor_1"
-    )
-    videos = sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir())
-    assert videos == ["sensor_1_seed1.mp4", "standard_seed1.mp4"]
-    assert (run_dir / "policy_seed1.pt").exists()
-    again = tmp_path / "again"
-    again.mkdir()
-    run_dir2, out2 = run_downstream("downstream_bc.py", again, synthetic_data, *argv, "--load-model", str(run_dir))
-    assert [s["score"] for s in out2["scores"]] == [
-        s["score"] for s in out["scores"]
-    ]  # the saved policies, evaluated again: the same episodes
-    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx(
-        [c[-1][2] for c in out["held_out_curves"].values()]
-    )
-    bad = run_script(
-        "downstream_bc.py",
-        "--domain",
-        "hopper",
-        "--data-dir",
-        str(synthetic_data),
-        *argv,
-        "--capture-video",
-        "--video-settings",
-        "sensor_11",
-        "--wandb-mode",
-        "disabled",
-        cwd=tmp_path,
-    )
-    assert bad.returncode != 0 and "not evaluated in this run" in bad.stderr
+    ]  # every setting: one compiled evaluation
+    run_dir, out = run_downstream("downstream_bc.py", tmp_path, synthetic_data, *argv, "--capture-video")
+    assert sorted(p.name for p in (tmp_path / "videos" / run_dir.name).iterdir()) == ["standard_seed1.mp4"]
+    assert len(imageio.mimread(str(tmp_path / "videos" / run_dir.name / "standard_seed1.mp4"))) > 1
+    assert (run_dir / "policy_seed1.pt").exists() and out["window_actions_scores"] == []
+    (tmp_path / "mlp").mkdir()
+    mlp_dir, _ = run_downstream("downstream_bc.py", tmp_path / "mlp", synthetic_data, "--baseline", "mlp", "--seeds", "1")
+    (tmp_path / "again").mkdir()
+    again = ["--load-model", str(run_dir), "--window-actions", str(mlp_dir)]
+    _, out2 = run_downstream("downstream_bc.py", tmp_path / "again", synthetic_data, *argv, *again)
+    assert [s["score"] for s in out2["scores"]] == [s["score"] for s in out["scores"]]  # the saved policies, the same episodes
+    held_out = [c[-1][2] for c in out["held_out_curves"].values()]
+    assert [c[-1][2] for c in out2["held_out_curves"].values()] == pytest.approx(held_out)
+    window = out2["window_actions_scores"]  # beside the normal scores: the same settings, another policy's past actions
+    assert [(s["task"], s["variant"], s["seed"]) for s in window] == [
+        (s["task"], s["variant"], s["seed"]) for s in out2["scores"]
+    ]
+    assert {s["window_actions"] for s in window} == {str(mlp_dir)}
+    assert [s["score"] for s in window] != [s["score"] for s in out2["scores"]]
+    for flag, value, message in (
+        ("--window-actions", str(tmp_path), "no policy_seed1.pt there"),
+        ("--domain", "cartpole", "unknown --domain"),
+    ):
+        bad = run_script(
+            "downstream_bc.py", "--data-dir", str(synthetic_data), *argv, flag, value, "--wandb-mode", "disabled", cwd=tmp_path
+        )
+        assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from conftest import check_finetuned, check_scores, run_downstream, run_downstream_dir, run_script
@@ -20,6 +21,12 @@ def test_td3bc(argv, tiny_checkpoint, synthetic_data, tmp_path):  # --finetune f
     )
     check_scores(out)
     assert out["algorithm"] == "td3bc"
+    # the diagnostics of a learning TD3-BC: at every --val-interval the actor's held-out action error and the critic's Q(s, a) on
+    # the held-out steps, beside the dataset's discounted return from those steps
+    assert all(
+        len(row) == 4 and np.isfinite(row[2]) and np.isfinite(row[3]) for c in out["held_out_curves"].values() for row in c
+    )
+    assert np.isfinite(out["held_out_discounted_return"]) and out["held_out_discounted_return"] != 0
     assert out["critic_input"] == ("representation" if "representation" in argv else "observation")
 
 
@@ -32,37 +39,9 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
 
     from conftest import start_script
 
-    argv = [
-        "--domain",
-        "hopper",
-        "--data-dir",
-        str(synthetic_data),
-        "--checkpoint",
-        str(tiny_checkpoint),
-        "--finetune",
-        "full",
-        "--num-steps",
-        "60",
-        "--batch-size",
-        "8",
-        "--seeds",
-        "2",
-        "--num-eval-envs",
-        "2",
-        "--episode-length",
-        "20",
-        "--val-interval",
-        "20",
-        "--val-samples",
-        "64",
-        "--save-interval",
-        "5",
-        "--bootstrap-reps",
-        "50",
-        "--save-model",
-        "--wandb-mode",
-        "disabled",
-    ]
+    argv = ["--domain", "hopper", "--data-dir", str(synthetic_data), "--checkpoint", str(tiny_checkpoint)]
+    argv += "--finetune full --num-steps 60 --batch-size 8 --seeds 2 --num-eval-envs 2 --episode-length 20".split()
+    argv += "--val-interval 20 --val-samples 64 --save-interval 5 --save-model --wandb-mode disabled".split()
     whole, whole_dir = run_downstream_dir(script, tmp_path / "whole", argv)
     check_scores(whole)  # the uninterrupted run is also each script's full fine-tuning test
     if script == "downstream_bc.py":
@@ -84,9 +63,9 @@ def test_a_killed_run_resumes_to_the_same_scores(script, tiny_checkpoint, synthe
     )
     if script == "downstream_bc.py":  # (the same code in both)
         bad = run_script(script, *argv, "--resume", str(run_dir), "--num-steps", "61", cwd=tmp_path / "killed")
-        assert bad.returncode != 0 and "differs from that run's in --num-steps" in bad.stderr
+        assert bad.returncode != 0 and "its --num-steps differs from this command's" in bad.stderr
     config = json.load(open(run_dir / "config.json"))
-    del config["args"]["video_settings"]  # as a run written before that option existed: it had the default, and resumes
+    del config["args"]["past_actions"]  # as a run written before that option existed: it had the default, and resumes
     json.dump(config, open(run_dir / "config.json", "w"))
     resumed = run_script(script, *argv, "--resume", str(run_dir), cwd=tmp_path / "killed")
     assert resumed.returncode == 0, resumed.stderr[-3000:]

@@ -48,25 +48,22 @@ def test_dry_run_lists_and_skips(tmp_path):
         runs_dir=str(runs),
         domains="hopper",
         objectives="all",
-        tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain,controls",
+        tasks="pretrain,pretrain-budget,zeroshot,bc,td3bc,bc-budget,recipe,budget,single-domain",
     )
     steps = study.plan(args)
     names = [st.name for st in steps]
     # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 4 and 8 epochs (16, the largest the curve runs
-    # until 8 and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 13 downstream runs (the demo scale runs no
+    # until 8 and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 12 downstream runs (the demo scale runs no
     # transformer TD3-BC), the MLP at the transformers' budget, the
     # curve's two BC runs, the report; the longer C-GPT and C-BERT runs (2500 steps at demo scale) and a zero-shot of each kept checkpoint;
-    # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the five fine-tuning recipes
-    assert len(steps) == 9 + 9 + 13 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 5 and names[-1] == "report"
+    # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the three fine-tuning recipes
+    assert len(steps) == 9 + 9 + 12 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 3 and names[-1] == "report"
     default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
-    # the default study: C-GPT, C-BERT and MTM pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned; BC of
-    # C-BERT full / last-layer / probe, no pre-training, C-GPT and MTM full, the raw MLP at its budget and at the transformers'; the MLP's
-    # TD3-BC; the two budget checks; the MLP at 2 and 3 x 256; the sensor protocol (mean for the 8 saved BC policies, MASK for the 5 component-level ones); the report
-    assert (
-        len(default) == 5 + 5 + 7 + 1 + 1 + 2 + 2 + 2 + 13 + 1
-        and "downstream_bc hopper: c-gpt (all, full)" in default
-        and "downstream_bc hopper: random" not in default
-    )
+    # the default study: the paper's six objectives pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned;
+    # BC of the six fully fine-tuned, C-BERT last-layer / probe, no pre-training, the raw MLP at its budget and at the transformers'; the
+    # MLP's TD3-BC; the two budget checks; the MLP at 2 and 3 x 256; the sensor protocol (mean for the 11 saved BC policies, MASK for the 7
+    # component-level ones); the report
+    assert len(default) == 8 + 8 + 10 + 1 + 2 + 1 + 2 + 2 + 11 + 7 + 1 and "downstream_bc hopper: smart (all, full)" in default
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
     # every step writes where the study looks
     assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")
@@ -214,7 +211,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "39 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
+    assert "53 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
     assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
     assert "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there" in proc.stdout
     assert "--run-dirs <2 run folders: the steps done>" in proc.stdout
@@ -227,12 +224,16 @@ def test_dry_run_lists_and_skips(tmp_path):
     torchrun = re.findall(
         r"-m torch.distributed.run --standalone --nproc_per_node=4 \S*(pasta_\w+.py) --domains all", gpus.stdout
     )
+    # C-BERT's study budget is done; its curve's are not
     assert torchrun == [
         "pasta_cgpt.py",
+        "pasta_cmtm.py",
+        "pasta_csmart.py",
         "pasta_mtm.py",
+        "pasta_smart.py",
         "pasta_cbert.py",
         "pasta_cbert.py",
-    ]  # C-BERT's study budget is done; its curve's are not
+    ]
     assert re.search(r"\n {10}\S*zeroshot_eval.py --checkpoint", gpus.stdout)  # a zero-shot job runs the script itself
 
 
@@ -352,16 +353,11 @@ def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
     steps = {
         st.name: st.needs
         for st in study.plan(
-            study.Args(
-                runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,zeroshot,bc,td3bc,single-domain,controls"
-            )
+            study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,zeroshot,bc,td3bc,single-domain")
         )
     }
     assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
     assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
-    assert steps["downstream_bc hopper: random"] == [
-        "pretrain c-bert on all"
-    ]  # the random-feature probe uses the architecture
     assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report"}
     some = {
         st.name for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))
@@ -475,15 +471,18 @@ def test_a_preempted_job_stops_its_command_with_ctrl_c_and_asks_to_be_requeued(t
 
 
 def flag(cmd, name):
-    """The value after `name` in a command, None where the command does not pass it."""
-    return cmd[cmd.index(name) + 1] if name in cmd else None
+    """The value `name` takes in a command: the one after it, else its script's default (a string either way; None: no such option)."""
+    if name in cmd:
+        return cmd[cmd.index(name) + 1]
+    value = study.command_args(cmd).get(name[2:].replace("-", "_"))
+    return None if value is None else str(value)
 
 
 def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     demo = {
         st.name: st.command
         for st in study.plan(
-            study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget,controls")
+            study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="pretrain,bc,td3bc,bc-budget")
         )
     }
     mlp, probe, full = (
@@ -498,9 +497,9 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     )
     # all 16 settings
     assert flag(full, "--seeds") == "3" and flag(full, "--num-eval-envs") == "16" and "--no-sensor-failure" not in full
-    # one recipe for the transformers; the MLP keeps its own
-    assert full[-len(study.BC_RECIPE) - 2 : -2] == study.BC_RECIPE and "--lr-schedule" not in mlp
-    assert flag(demo["downstream_bc hopper: random"], "--num-steps") == "20000"  # the random-feature probe trains like a probe
+    # one recipe for the transformers, the script's defaults; the MLP keeps the paper's
+    assert "--lr-schedule" not in full and flag(full, "--lr-schedule") == "cosine" and flag(full, "--grad-clip") == "1.0"
+    assert flag(mlp, "--lr-schedule") == "constant" and flag(mlp, "--grad-clip") == "0" and flag(mlp, "--adam-betas") == "0.9"
     # not at demo scale
     assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo
     paper = {
@@ -522,14 +521,14 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
         for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", tasks="bc"))
         if st.name.startswith("downstream_bc hopper budget")
     ]
-    equal = demo[
-        "downstream_bc hopper: mlp at the transformers' budget"
-    ]  # the MLP's control: the transformers' steps and batch, its own recipe
+    # the MLP's control: the transformers' steps and batch, its own recipe
+    equal = demo["downstream_bc hopper: mlp at the transformers' budget"]
     assert (flag(equal, "--num-steps"), flag(equal, "--batch-size"), flag(equal, "--seeds")) == (
         str(study.BC_STEPS),
         "64",
         "3",
-    ) and "--lr-schedule" not in equal
+    )
+    assert flag(equal, "--lr-schedule") == "constant"
 
 
 def test_the_local_launcher_runs_steps_that_appear_on_the_way(monkeypatch, tmp_path):
@@ -575,7 +574,7 @@ def test_the_local_launcher_waits_for_what_a_step_needs_and_runs_the_report_last
 
 
 def test_a_domains_checked_steps_need_the_budget_check_and_the_run_it_compares_with(tmp_path):
-    """The check's verdict (issue 40) reads C-BERT full's seed 1 at the study's steps and the check's run at twice them: every step whose steps
+    """The check's verdict reads C-BERT full's seed 1 at the study's steps and the check's run at twice them: every step whose steps
     it decides waits for both, so no launcher trains them at a budget the check then changes."""
     steps = {
         st.name: st.needs

@@ -18,7 +18,7 @@ TINY = (
 ).split()
 BC = (
     "--domain hopper --num-steps 6 --batch-size 8 --seeds 1 --num-eval-envs 2 --episode-length 20 --val-interval 3 "
-    "--bootstrap-reps 50 --wandb-mode disabled"
+    "--wandb-mode disabled"
 ).split()  # the evaluation batch of every downstream test (conftest.FAST): compiled once a session
 
 
