@@ -260,6 +260,9 @@ if __name__ == "__main__":
         step, wandb_id = ckpt["step"], ckpt["wandb_id"]
         run_dir = os.path.dirname(os.path.abspath(args.resume))
         run_name = os.path.basename(run_dir)
+        if rank == 0 and os.path.exists(metrics := os.path.join(run_dir, "metrics.jsonl")):  # steps after it are trained again
+            kept = [line for line in open(metrics) if json.loads(line)["step"] <= step]
+            open(metrics, "w").writelines(kept)
     else:
         run_name = f"{args.domains.replace(',', '+')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_dir = os.path.join(args.runs_dir, run_name)

@@ -272,6 +272,8 @@ def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     first = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    with open(run_dir / "metrics.jsonl", "a") as f:  # as a run killed after its checkpoint leaves it: a step trained again on resume
+        f.write(json.dumps({"step": first["step"] + 1, "val/loss": 9.0}) + "\n")
     proc = run_script(
         "pasta_cbert.py",
         "--domains",
@@ -289,7 +291,8 @@ def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
     second = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     steps = [json.loads(line)["step"] for line in open(run_dir / "metrics.jsonl")]
     assert second["step"] == json.load(open(run_dir / "config.json"))["total_steps"] > first["step"]
-    assert steps == sorted(steps) and steps[-1] == second["step"] and any(s > first["step"] for s in steps)
+    assert steps == sorted(set(steps)) and steps[-1] == second["step"] and any(s > first["step"] for s in steps)
+    assert first["step"] + 1 not in steps  # the lines after the checkpoint it resumed from are dropped, not kept twice
     assert not torch.equal(first["model"]["head.weight"], second["model"]["head.weight"])
 
 
