@@ -297,6 +297,10 @@ if __name__ == "__main__":
         if mismatch:
             raise SystemExit(f"error: checkpoint {args.resume} is incompatible with this run ({', '.join(mismatch)} differ)")
         model.load_state_dict(ckpt["model"])
+        if "optimizer" not in ckpt:  # a finished run's checkpoint as the repository keeps it (docs/outputs.md)
+            raise SystemExit(
+                f"error: {args.resume} holds no optimizer state: it is a finished run's, to fine-tune, not to resume"
+            )
         optimizer.load_state_dict(ckpt["optimizer"])
         step, wandb_id = ckpt["step"], ckpt["wandb_id"]
         run_dir = os.path.dirname(os.path.abspath(args.resume))
