@@ -61,7 +61,8 @@ class Args:
     max_mask_ratio: float = 0.6
     """random masking ratio drawn per window in [0, max_mask_ratio] (paper: 0.6)"""
     state_weight: float = 0.2
-    """probability that the autoregressive cut falls on a state rather than an action (MTM: 0.2 states, 0.1 returns, 0.7 actions; no returns here)"""
+    """probability that the autoregressive cut falls on a state, else on an action (0.8): MTM weighs states 0.2, returns 0.1
+    and actions 0.7, and with no returns here their 0.1 goes to the actions (docs/implementation-notes.md)"""
     loss: str = "all"
     """tokens in the training loss: all (MTM's code) or masked"""
 
