@@ -956,30 +956,30 @@ def plan(args: Args):
                         note if st.state == "done" else "",
                     )
                 )
-    curve_step = lambda st: " budget " in st.name and st.name.split(":")[0].endswith(" epochs")  # noqa: E731 - the curve's own budgets
-    done_runs = [st.run for st in steps if st.state == "done" and st.run and not curve_step(st)]
-    curve_runs = [st.run for st in steps if st.state == "done" and st.run and curve_step(st)]
+    kinds = {kind: [] for kind in ("run", "curve", "budget", "recipe", "tuning", "control", "sensor")}
+    for st in steps:
+        if st.state == "done" and st.run:
+            kinds[check_kind(st.name)].append(st.run)
+    needs = [step.name for step in steps if step.state != "blocked"]
+    common = ["--runs", runs_dir, "--out", args.report_dir, *(["--run-dirs", *kinds["run"]] if kinds["run"] else [])]
+    checks = [flag for kind, runs in kinds.items() if kind != "run" and runs for flag in (f"--{kind}-dirs", *runs)]
+    steps.append(Step("report", [sys.executable, script("report.py"), *common], "always", needs, "report"))
     steps.append(
-        Step(
-            "report",
-            [
-                sys.executable,
-                script("report.py"),
-                "--runs",
-                runs_dir,
-                "--out",
-                args.report_dir,
-                "--exp-prefix",
-                "study-",
-                *(["--run-dirs", *done_runs] if done_runs else []),
-                *(["--curve-dirs", *curve_runs] if curve_runs else []),
-            ],
-            "always",
-            [step.name for step in steps if step.state != "blocked"],
-            "report",
-        )
+        Step("report checks", [sys.executable, script("report_checks.py"), *common, *checks], "always", needs, "report")
     )
     return steps
+
+
+def check_kind(name: str) -> str:
+    """Which part of the report a step's run feeds, by the plan's own names for its steps: 'run' (the paper's tables and figures,
+    report.py) or one of report_checks.py's (the pre-training budget curve, the downstream budget check, the recipes, the MLP's
+    tuning, the MLP at the transformers' budget, the sensor protocols)."""
+    head = name.split(":")[0]
+    if " budget " in name and head.endswith(" epochs"):
+        return "curve"
+    checks = {"sensor": name.startswith("sensor "), "budget": head.endswith(" budget"), "recipe": " recipe" in head}
+    checks |= {"tuning": ": mlp tuning " in name, "control": name.endswith("mlp at the transformers' budget")}
+    return next((kind for kind, yes in checks.items() if yes), "run")
 
 
 def missing_output(args: Args, name: str):
@@ -1005,7 +1005,7 @@ def shown(cmd: list) -> str:
     out, i = [], 0
     while i < len(cmd):
         out.append(cmd[i])
-        if cmd[i] in ("--run-dirs", "--curve-dirs"):
+        if cmd[i].endswith("-dirs"):
             j = next((k for k in range(i + 1, len(cmd)) if cmd[k].startswith("--")), len(cmd))
             out.append(f"<{j - i - 1} run folders: the steps done>")
             i = j

@@ -145,15 +145,19 @@ def launch_submitit(args, plan, job_command, missing_output):
             for pattern in ("*/zeroshot.json", "*/scores.json", "*/metrics.jsonl")
             for p in glob.glob(os.path.join(args.runs_dir, pattern))
         ]
-        report = os.path.join(args.report_dir, "tables.md")
-        fresh_report = os.path.exists(report) and all(os.path.getmtime(report) >= os.path.getmtime(p) for p in outputs)
+
+        def fresh(name):  # a report written after every run output it reads
+            report = os.path.join(args.report_dir, name)
+            return os.path.exists(report) and all(os.path.getmtime(report) >= os.path.getmtime(p) for p in outputs)
+
+        fresh_reports = {"report": fresh("tables.md"), "report checks": fresh("checks.md")}
         elsewhere = {
             n: j for n, j in elsewhere.items() if job_alive(executor, j)
         }  # claimed by another submission, still running
         done = {
             n
             for n, step in steps.items()
-            if (step.state == "done" or (n == "report" and fresh_report)) and n not in running and n not in elsewhere
+            if (step.state == "done" or fresh_reports.get(n)) and n not in running and n not in elsewhere
         }
         waiting = False
         with open(os.path.join(args.log_dir, "claims", ".lock"), "w") as lock:

@@ -40,7 +40,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # (started together, both compiled it: 2 x 30 s).
 SLOWEST_FIRST = (
     "test_downstream_resume.py test_collect_sac.py test_downstream_bc.py test_pretrain.py test_study.py "
-    "test_downstream.py test_variant.py test_zeroshot.py test_report.py test_modality.py test_export_minari.py "
+    "test_downstream.py test_variant.py test_zeroshot.py test_report.py test_report_checks.py test_modality.py test_export_minari.py "
     "test_common.py test_forkserver.py"
 ).split()
 
@@ -302,3 +302,54 @@ def run_downstream_dir(script, folder, argv):
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (folder / "runs").iterdir()
     return json.load(open(run_dir / "scores.json")), run_dir
+
+
+# ------------------------------------------------------------------------------------ report runs (synthetic score files)
+
+
+def write_run(
+    folder,
+    name,
+    algorithm,
+    domain,
+    baseline="none",
+    finetune="full",
+    objective="c-bert",
+    tokenization="component",
+    pretrain=("halfcheetah", "hopper", "walker2d", "ant"),
+    scores=None,
+    exp_name="study-x",
+    extra=None,
+):
+    d = folder / name
+    d.mkdir(parents=True)
+    rows = [{"task": t, "variant": v, "seed": s, "score": float(x), "return": 0.0} for (t, v, s), x in scores.items()]
+    json.dump(
+        {
+            "args": {"exp_name": exp_name},
+            "algorithm": algorithm,
+            "domain": domain,
+            "baseline": baseline,
+            "finetune": finetune,
+            "objective": None if baseline == "mlp" else objective,
+            "tokenization": None if baseline == "mlp" else tokenization,
+            "pretrain_domains": None if baseline == "mlp" else list(pretrain),
+            "scores": rows,
+        }
+        | (extra or {}),
+        open(d / "scores.json", "w"),
+    )
+
+
+def section(md, title):
+    """The lines of the markdown section whose heading starts with `title`."""
+    lines = md.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("## " + title)) + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return lines[start:end]
+
+
+def sensor_scores(rng, seeds=(1, 2, 3)):
+    return {("sensor_failure", f"sensor_{i}", s): rng.uniform(0, 1) for i in range(11) for s in seeds} | {
+        ("standard", "standard", s): rng.uniform(0, 1) for s in seeds
+    }

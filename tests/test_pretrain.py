@@ -272,7 +272,9 @@ def test_resume_continues_from_the_saved_step(synthetic_data, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     first = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    with open(run_dir / "metrics.jsonl", "a") as f:  # as a run killed after its checkpoint leaves it: a step trained again on resume
+    with open(
+        run_dir / "metrics.jsonl", "a"
+    ) as f:  # as a run killed after its checkpoint leaves it: a step trained again on resume
         f.write(json.dumps({"step": first["step"] + 1, "val/loss": 9.0}) + "\n")
     proc = run_script(
         "pasta_cbert.py",

@@ -57,16 +57,16 @@ def test_dry_run_lists_and_skips(tmp_path):
     # transformer TD3-BC), the MLP at the transformers' budget, the
     # curve's two BC runs, the report; the longer C-GPT and C-BERT runs (2500 steps at demo scale) and a zero-shot of each kept checkpoint;
     # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the three fine-tuning recipes
-    assert len(steps) == 9 + 9 + 12 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 3 and names[-1] == "report"
+    assert len(steps) == 9 + 9 + 12 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 3 + 1 and names[-2:] == ["report", "report checks"]
     default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
     # the default study: the paper's six objectives pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned;
     # BC of the six fully fine-tuned, C-BERT last-layer / probe, no pre-training, the raw MLP at its budget and at the transformers'; the
     # MLP's TD3-BC; the two budget checks; the MLP at 2 and 3 x 256; the sensor protocol (mean for the 11 saved BC policies, MASK for the 7
     # component-level ones); the report
-    assert len(default) == 8 + 8 + 10 + 1 + 2 + 1 + 2 + 2 + 11 + 7 + 1 and "downstream_bc hopper: smart (all, full)" in default
+    assert len(default) == 8 + 8 + 10 + 1 + 2 + 1 + 2 + 2 + 11 + 7 + 2 and "downstream_bc hopper: smart (all, full)" in default
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
     # every step writes where the study looks
-    assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.name != "report")
+    assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.stage != "report")
     cmds = {st.name: st.command for st in steps}
     assert (
         flag(cmds["pretrain c-bert budget 4 epochs"], "--epochs") == "4"
@@ -88,7 +88,7 @@ def test_dry_run_lists_and_skips(tmp_path):
         f"zero-shot c-gpt budget step {k}" for k in range(500, 2501, 500)
     ]
     assert all(needs == ["pretrain c-gpt budget"] for n, (_, needs) in budget.items() if n.startswith("zero-shot c-gpt"))
-    assert all(st.state == "todo" for st in steps[:-1])
+    assert all(st.state == "todo" for st in steps[:-2])
     assert {st.stage for st in steps} == {"pretrain", "zeroshot", "downstream", "report"} and steps[0].stage == "pretrain"
     done = fake_pretrain(runs, cmds["pretrain c-bert on all"], 10, 10, stamp=100)
     partial = fake_pretrain(runs, cmds["pretrain c-gpt on all"], 4, 10, stamp=101)
@@ -211,7 +211,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "53 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
+    assert "54 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
     assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
     assert "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there" in proc.stdout
     assert "--run-dirs <2 run folders: the steps done>" in proc.stdout
@@ -358,11 +358,11 @@ def test_each_step_needs_the_pre_training_of_its_checkpoint(tmp_path):
     }
     assert steps["zero-shot c-gpt (all)"] == ["pretrain c-gpt on all"] and steps["pretrain c-gpt on all"] == []
     assert steps["downstream_bc hopper: c-bert (hopper, full)"] == ["pretrain c-bert on hopper"]
-    assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report"}
+    assert steps["downstream_bc hopper: mlp"] == [] and set(steps["report"]) == set(steps) - {"report", "report checks"}
     some = {
         st.name for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), objectives="mtm", tasks="pretrain,zeroshot"))
     }
-    assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report"}
+    assert some == {"pretrain mtm on all", "zero-shot mtm (all)", "report", "report checks"}
 
 
 SMOKE = "--scale smoke --objectives c-gpt,mtm --tasks pretrain,zeroshot --domains hopper --poll-seconds 0.5".split()
@@ -386,7 +386,7 @@ def test_submitit_runs_steps_side_by_side_in_dependency_order(smoke_clone, synth
     data = ["--data-dir", str(synthetic_data)]
     (tmp_path / "submitit").mkdir()
     proc = run_script("study.py", *SMOKE, *data, "--launcher", "submitit", cwd=tmp_path / "submitit")
-    assert proc.returncode == 0 and "submitted 5 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.returncode == 0 and "submitted 6 jobs; 0 failed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
     records = {
         r["name"]: r
         for r in (json.load(open(p)) for p in glob.glob(str(tmp_path / "submitit" / "study_logs" / "steps" / "*.json")))
@@ -435,7 +435,7 @@ def test_submitit_does_not_start_what_a_failed_step_is_needed_for(synthetic_data
     assert "skipped zero-shot c-gpt (all): it needs pretrain c-gpt on all" in out and "skipped report" in out
     ran = {json.load(open(p))["name"] for p in glob.glob(str(tmp_path / "study_logs" / "steps" / "*.json"))}
     assert ran == {"pretrain c-gpt on all", "pretrain mtm on all", "zero-shot mtm (all)"}  # the rest went on
-    assert "1 failed, 2 not started" in out
+    assert "1 failed, 3 not started" in out
 
 
 @pytest.mark.slow
