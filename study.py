@@ -136,11 +136,7 @@ class Args:
 # downstream_bc.py's defaults are the study's recipe for every transformer policy (docs/results.md, "The fine-tuning recipe"):
 # warm-up + cosine, AdamW 0.01, betas (0.9, 0.95), clip 1.0; the raw MLP keeps the paper's constant Adam, PAPER_RECIPE
 PAPER_RECIPE = "--lr-schedule constant --weight-decay 0 --adam-betas 0.9 0.999 --grad-clip 0".split()
-RECIPES = {
-    "constant": PAPER_RECIPE,
-    "cosine": [],
-    "cosine-mask-past-actions": ["--past-actions", "mask"],
-}  # compared at equal steps
+RECIPES = {"constant": PAPER_RECIPE, "cosine": [], "cosine-mask-past-actions": ["--past-actions", "mask"]}  # at equal steps
 MLP_TUNING = (
     2,
     3,
@@ -160,38 +156,33 @@ def flags(text: str) -> list:
     return text.split()
 
 
-MLP = PAPER_RECIPE + flags(
-    "--num-steps 20000 --batch-size 256 --val-interval 1000 --val-samples 2048"
-)  # the raw MLP's own recipe
+MLP = PAPER_RECIPE + flags("--num-steps 20000 --batch-size 256 --val-interval 1000 --val-samples 2048")  # the raw MLP's own
 STANDARD = flags("--no-sensor-failure --no-dynamics-change")  # the standard task only
+SMOKE = "--batch-size 8 --episode-length 20 --wandb-mode disabled"
+# per scale: pre-training (--epochs: replaced by the budget curve's verdict, study_epochs, where a scale has a curve), zero-shot, the
+# budget task (steps of the longer run, steps between its kept checkpoints), the downstream steps per (script, policy: a raw MLP, a
+# probe with its cheap steps, a transformer that trains; None: not run at this scale), the pre-training budget curve (epochs: the
+# last only if the one before it is not flat) and its BC runs, the bc-budget check (twice the BC steps) and the recipe task
 BUDGETS = {
     "demo": {
-        "pretrain": flags(
-            "--epochs 4"
-        ),  # --epochs: replaced by the budget curve's verdict (study_epochs) where a scale has a curve
+        "pretrain": flags("--epochs 4"),
         "zeroshot": flags("--num-samples 64"),
         "budget": (2500, 500),
-        "downstream": {  # per (script, policy): a raw-observation MLP, a probe (frozen features: cheap steps), a transformer that trains
+        "downstream": {
             "bc mlp": MLP + flags("--seeds 20 --save-model"),
             "bc probe": flags("--num-steps 20000 --batch-size 256 --val-interval 1000 --save-model"),
             "bc trained": flags("--save-model"),  # the script's defaults: 6000 x 64, 3 seeds, 16 rollouts per setting
             "bc mlp tuning": MLP + flags("--seeds 5") + STANDARD,  # the MLP's budget, 5 seeds, the standard task
-            "bc mlp equal budget": PAPER_RECIPE
-            + flags("--val-samples 2048 --save-model"),  # the MLP at the transformers' budget
+            "bc mlp equal budget": PAPER_RECIPE + flags("--val-samples 2048 --save-model"),  # at the transformers' budget
             "td3bc mlp": flags("--num-steps 20000 --batch-size 256 --val-interval 100 --val-samples 2048"),
-            "td3bc trained": None,  # None: not run at this scale (a transformer's TD3-BC does not fit the demo's CPU budget)
+            "td3bc trained": None,  # a transformer's TD3-BC does not fit the demo's CPU budget
         },
-        "curve": (
-            4,
-            8,
-            16,
-            32,
-        ),  # pre-training budget curve (epochs): 32 only if 16 is not flat against 8; the study's: study_epochs
+        "curve": (4, 8, 16, 32),
         "curve-bc": flags("--seeds 1 --save-model"),  # "bc trained", seed 1
         "bc-budget": flags(f"--num-steps {2 * BC_STEPS} --seeds 1 --val-interval {BC_STEPS // 15}") + STANDARD,
         "recipe": (flags("--num-steps 1500 --num-eval-envs 8 --val-interval 100") + STANDARD, RECIPES),
     },
-    "paper": {  # the paper's budgets, and its BC recipe (constant Adam) for every policy
+    "paper": {  # the paper's budgets, and its BC recipe (constant Adam) for every policy; no recipe task, no curve
         "pretrain": flags("--n-layer 10 --n-embd 256 --batch-size 4096 --epochs 3"),
         "zeroshot": flags("--num-samples 2048"),
         "budget": (100000, 10000),
@@ -202,11 +193,11 @@ BUDGETS = {
             for p in ("mlp", "probe", "trained")
         },
         "bc-budget": PAPER_RECIPE
-        + flags("--num-steps 160000 --batch-size 1024 --seeds 1 --num-eval-envs 256 --val-interval 2000")
-        + STANDARD,  # twice the paper's BC steps
+        + STANDARD
+        + flags("--num-steps 160000 --batch-size 1024 --seeds 1 --num-eval-envs 256 --val-interval 2000"),
         "recipe": None,
         "curve": None,
-    },  # None: not run (the paper's BC recipe is given; its pre-training budget too)
+    },
     "smoke": {
         "pretrain": flags(
             "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 8 --eval-batches 1 --epochs 0.05 --wandb-mode disabled"
@@ -214,28 +205,19 @@ BUDGETS = {
         "zeroshot": flags("--num-samples 8 --wandb-mode disabled"),
         "budget": (4, 2),
         "downstream": {
-            f"{s} {p}": flags(
-                "--num-steps 5 --batch-size 8 --num-eval-envs 2 --seeds 2 --episode-length 20 --wandb-mode disabled"
-            )
+            f"{s} {p}": flags(f"--num-steps 5 --num-eval-envs 2 --seeds 2 {SMOKE}")
             for s in ("bc", "td3bc")
             for p in ("mlp", "probe", "trained")
         },
-        "bc-budget": flags("--num-steps 10 --batch-size 8 --seeds 1 --num-eval-envs 1 --episode-length 20 --val-interval 2")
-        + STANDARD
-        + flags("--wandb-mode disabled"),
+        "bc-budget": flags(f"--num-steps 10 --seeds 1 --num-eval-envs 1 --val-interval 2 {SMOKE}") + STANDARD,
         "recipe": (
-            flags(
-                "--num-steps 6 --batch-size 8 --seeds 1 --num-eval-envs 1 --episode-length 20 --val-interval 2 --wandb-mode disabled"
-            )
-            + STANDARD,
-            {k: v for k, v in RECIPES.items() if k in ("constant", "cosine")},
+            flags(f"--num-steps 6 --seeds 1 --num-eval-envs 1 --val-interval 2 {SMOKE}") + STANDARD,
+            dict(list(RECIPES.items())[:2]),
         ),
         "curve": (0.025, 0.05),
-        "curve-bc": flags(
-            "--num-steps 5 --batch-size 8 --num-eval-envs 1 --seeds 1 --episode-length 20 --wandb-mode disabled"
-        ),
+        "curve-bc": flags(f"--num-steps 5 --num-eval-envs 1 --seeds 1 {SMOKE}"),
     },
-}  # budget: (steps of the longer run, steps between its kept checkpoints)
+}
 
 
 def script(name: str) -> str:
@@ -262,18 +244,9 @@ def find_run(runs_dir: str, exp_name: str, prefix: str = "*"):
     return found[-1] if found else None
 
 
-IGNORED = {
-    "exp_name",
-    "runs_dir",
-    "resume",
-    "wandb_mode",
-    "wandb_project",
-    "wandb_entity",
-    "compile",
-    "cache_gb",
-    "save_interval",
-    "env_chunk",
-}  # change no result (env_chunk: the rollouts' float rounding only)
+# fields that change no result (env_chunk: the rollouts' float rounding only)
+IGNORED = {"exp_name", "runs_dir", "resume", "wandb_mode", "wandb_project", "wandb_entity", "compile", "save_interval"}
+IGNORED |= {"cache_gb", "env_chunk"}
 
 
 @functools.lru_cache(maxsize=None)
@@ -455,19 +428,8 @@ def pretrain_command(args: Args, obj: str, dom: str, epochs) -> list:
     flags = list(BUDGETS[args.scale]["pretrain"])
     flags[flags.index("--epochs") + 1] = str(epochs)
     exp = f"study-{obj}-{'multi' if dom == 'all' else dom}-{tag(epochs)}"
-    return [
-        sys.executable,
-        script(PRETRAIN[obj]),
-        "--domains",
-        dom,
-        "--data-dir",
-        args.data_dir,
-        "--exp-name",
-        exp,
-        "--runs-dir",
-        args.runs_dir,
-        *flags,
-    ]
+    run = ["--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", args.runs_dir]
+    return [sys.executable, script(PRETRAIN[obj]), "--domains", dom, *run, *flags]
 
 
 def final_val_loss(run):
@@ -575,94 +537,45 @@ def plan(args: Args):
         run, note = match_run(runs_dir, cmd[cmd.index("--exp-name") + 1], cmd)
         state = pretrain_state(run)
         if always or state == "done":
-            steps.append(
-                Step(
-                    name,
-                    cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []),
-                    state,
-                    [],
-                    "pretrain",
-                    run,
-                    note,
-                )
-            )
-            checkpoints[(obj, dom, str(epochs))] = (
-                os.path.join(run, "checkpoint.pt") if run else f"<{cmd[cmd.index('--exp-name') + 1]} checkpoint>"
-            )
+            resume = ["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []
+            steps.append(Step(name, cmd + resume, state, [], "pretrain", run, note))
+            exp = cmd[cmd.index("--exp-name") + 1]
+            checkpoints[(obj, dom, str(epochs))] = os.path.join(run, "checkpoint.pt") if run else f"<{exp} checkpoint>"
 
     def zeroshot(key, exp, name, needs):
-        cmd = [
-            sys.executable,
-            script("zeroshot_eval.py"),
-            "--checkpoint",
-            checkpoints[key],
-            "--exp-name",
-            exp,
-            "--runs-dir",
-            runs_dir,
-            *b["zeroshot"],
-        ]
+        cmd = [sys.executable, script("zeroshot_eval.py"), "--checkpoint", checkpoints[key], "--exp-name", exp]
+        cmd += ["--runs-dir", runs_dir, *b["zeroshot"]]
         run, note = match_run(runs_dir, exp, cmd)
-        steps.append(
-            Step(
-                name,
-                cmd,
-                "done" if run and os.path.exists(os.path.join(run, "zeroshot.json")) else "todo",
-                needs,
-                "zeroshot",
-                run,
-                note,
-            )
-        )
+        state = "done" if run and os.path.exists(os.path.join(run, "zeroshot.json")) else "todo"
+        steps.append(Step(name, cmd, state, needs, "zeroshot", run, note))
 
     def downstream(name, script_name, domain, exp, finetune, baseline, budget, key, needs, also=None):
         """`also`: another budget whose finished run holds this step's (the study's 3-seed run holds the curve's seed 1)."""
 
         def make(flags):
-            return [
-                sys.executable,
-                script(script_name),
-                "--domain",
-                domain,
-                "--data-dir",
-                args.data_dir,
-                "--exp-name",
-                exp,
-                "--runs-dir",
-                runs_dir,
+            where = ["--domain", domain, "--data-dir", args.data_dir, "--exp-name", exp, "--runs-dir", runs_dir]
+            policy = [
                 "--finetune",
                 finetune,
                 "--baseline",
                 baseline,
                 *flags,
-            ] + (["--checkpoint", checkpoints[key]] if key else [])
+                *(["--checkpoint", checkpoints[key]] if key else []),
+            ]
+            return [sys.executable, script(script_name), *where, *policy]
 
         plain, ignore = make(budget), {"checkpoint"} if baseline == "scratch" else ()  # scratch reads only the architecture
         run, note = match_run(runs_dir, exp, plain, ignore)
-        if (
-            run is None
-            and also
-            and (other := match_run(runs_dir, "", make(also))[0])
-            and downstream_step(other, make(also))[1] == "done"
-        ):
+        other = match_run(runs_dir, "", make(also))[0] if run is None and also else None
+        if other and downstream_step(other, make(also))[1] == "done":
             run, note = other, ""
         cmd, state = downstream_step(run, plain)
-        if state == "partial" and (
-            finished := match_run(runs_dir, exp, plain, ignore, holding="scores.json")[0]
-        ):  # a run again does not hide the finished one
-            steps.append(
-                Step(
-                    name,
-                    plain,
-                    "done",
-                    needs,
-                    "downstream",
-                    finished,
-                    f"done; {os.path.basename(run)}, a newer run of its command, is unfinished "
-                    "(python study.py --rerun-for-policies resumes it)",
-                    newer=run,
-                )
+        finished = match_run(runs_dir, exp, plain, ignore, holding="scores.json")[0] if state == "partial" else None
+        if finished:  # a run again does not hide the finished one
+            note = (
+                f"done; {os.path.basename(run)}, a newer run of its command, is unfinished (--rerun-for-policies resumes it)"
             )
+            steps.append(Step(name, plain, "done", needs, "downstream", finished, note, newer=run))
             return
         steps.append(Step(name, cmd, state, needs, "downstream", run, note))
 
@@ -671,88 +584,45 @@ def plan(args: Args):
         for d in domains if obj == "c-bert" and "single-domain" in tasks else []:
             # single-domain pre-training gets the multi-domain model's steps
             found = os.path.exists(os.path.join(args.data_dir, f"{d}.npz"))
-            pretrain(
-                obj,
-                d,
-                matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study,
-                f"pretrain {obj} on {d}",
-                "pretrain" in tasks,
-            )
+            epochs = matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study
+            pretrain(obj, d, epochs, f"pretrain {obj} on {d}", "pretrain" in tasks)
     curve = []  # the pre-training budget curve: C-BERT at each budget (the study's own budget is its run above), the last only if not flat before it
     if "pretrain-budget" in tasks and "c-bert" in PRETRAIN:
         curve = [e for e in budgets if str(e) != epochs_study]
     for epochs in curve:
         pretrain("c-bert", "all", epochs, f"pretrain c-bert budget {epochs} epochs")
     total, every = b["budget"]
-    for obj in [
-        o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks
-    ]:  # one longer run, its checkpoints kept
+    for obj in [o for o in ("c-gpt", "c-bert") if o in objectives and "budget" in tasks]:  # one longer run, checkpoints kept
         exp = f"study-budget-{obj}"
-        cmd = [
-            sys.executable,
-            script(PRETRAIN[obj]),
-            "--domains",
-            "all",
-            "--data-dir",
-            args.data_dir,
-            "--exp-name",
-            exp,
-            "--runs-dir",
-            runs_dir,
-            *b["pretrain"],
-            "--steps",
-            str(total),
-            "--save-interval",
-            str(every),
-            "--keep-checkpoints",
-            "--eval-interval",
-            str(math.gcd(100, every)),
-        ]
+        longer = f"--steps {total} --save-interval {every} --keep-checkpoints --eval-interval {math.gcd(100, every)}".split()
+        cmd = [sys.executable, script(PRETRAIN[obj]), "--domains", "all", "--data-dir", args.data_dir, "--exp-name", exp]
+        cmd += ["--runs-dir", runs_dir, *b["pretrain"], *longer]
         run, note = match_run(runs_dir, exp, cmd)
         state = pretrain_state(run)
-        steps.append(
-            Step(
-                f"pretrain {obj} budget",
-                cmd + (["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []),
-                state,
-                [],
-                "pretrain",
-                run,
-                note,
-            )
-        )
+        resume = ["--resume", os.path.join(run, "checkpoint.pt")] if state == "partial" else []
+        steps.append(Step(f"pretrain {obj} budget", cmd + resume, state, [], "pretrain", run, note))
         for k in [*range(every, total, every), total]:
             checkpoints[(obj, "budget", str(k))] = (
                 os.path.join(run, f"checkpoint_{k}.pt") if run else f"<{exp} checkpoint_{k}>"
             )
-            zeroshot(
-                (obj, "budget", str(k)),
-                f"study-budget-zeroshot-{obj}-{k}",
-                f"zero-shot {obj} budget step {k}",
-                [f"pretrain {obj} budget"],
-            )
+            key, name = (obj, "budget", str(k)), f"zero-shot {obj} budget step {k}"
+            zeroshot(key, f"study-budget-zeroshot-{obj}-{k}", name, [f"pretrain {obj} budget"])
     for obj, dom, epochs in [k for k in checkpoints if k[1] != "budget"]:
+        exp = f"study-zeroshot-{obj}-{dom}-{tag(epochs)}"
         if obj == "c-bert" and dom == "all" and epochs != epochs_study:
             zeroshot(
                 (obj, dom, epochs),
-                f"study-zeroshot-{obj}-{dom}-{tag(epochs)}",
+                exp,
                 f"zero-shot c-bert budget {epochs} epochs",
                 [f"pretrain c-bert budget {epochs} epochs"],
             )
         elif "zeroshot" in tasks:
-            zeroshot(
-                (obj, dom, epochs),
-                f"study-zeroshot-{obj}-{dom}-{tag(epochs)}",
-                f"zero-shot {obj} ({dom})",
-                [f"pretrain {obj} on {dom}"],
-            )
+            zeroshot((obj, dom, epochs), exp, f"zero-shot {obj} ({dom})", [f"pretrain {obj} on {dom}"])
     for d in domains:
         # this domain's transformers train twice the steps
         double = bc_doubled(args, b, d, checkpoints.get(("c-bert", "all", epochs_study)))
-        first, wait = (
-            len(steps),
-            set(),
-        )  # wait: this domain's steps whose steps the check decides, C-BERT full's own aside (the check compares with it)
+        # wait: this domain's steps whose steps the check decides, C-BERT full's own aside (the check compares with it)
+        first, wait = len(steps), set()
         jobs = [("downstream_bc.py", obj, "all", "full", "none") for obj in PRETRAIN]  # Figure 2a, Table 1
         jobs += [("downstream_bc.py", "c-bert", "all", ft, "none") for ft in ("probe", "last-layer")]  # Figure 3a
         jobs += [
