@@ -162,42 +162,46 @@ def marginal_log_probs(data, tokenizer):
 # ---------------------------------------------------------------------------------------------- objective
 
 
-def bert_masks(batch, tokenizer, args, gen):
-    """Chosen positions and the corrupted input: MASK / random value / unchanged in 0.8 / 0.1 / 0.1."""
-    tokens, kinds = batch["tokens"], batch["kinds"]
+def masks(batch, ctx):
+    """[(term, inputs, masked, predicted)]: one term; 15% of the state and action tokens are chosen and predicted, of which 80%
+    read MASK, 10% a random value and 10% themselves (`masked`: the first two, whose input is not their own value)."""
+    tokens, kinds, args = batch["tokens"], batch["kinds"], ctx.args
     candidates = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # never ENV or PAD
-    chosen = candidates & (torch.rand(tokens.shape, generator=gen) < args.noise_ratio)
-    r = torch.rand(tokens.shape, generator=gen)
-    random_tokens = torch.randint(tokenizer.num_bins, tokens.shape, generator=gen)
-    inputs = torch.where(chosen & (r < args.mask_prob), tokenizer.mask_token, tokens)
+    chosen = candidates & (torch.rand(tokens.shape, generator=ctx.gen) < args.noise_ratio)
+    r = torch.rand(tokens.shape, generator=ctx.gen)
+    random_tokens = torch.randint(ctx.tokenizer.num_bins, tokens.shape, generator=ctx.gen)
+    inputs = torch.where(chosen & (r < args.mask_prob), ctx.tokenizer.mask_token, tokens)
     inputs = torch.where(chosen & (r >= args.mask_prob) & (r < args.mask_prob + args.random_prob), random_tokens, inputs)
-    return inputs, chosen
+    return [("masked tokens", inputs, chosen & (r < args.mask_prob + args.random_prob), chosen)]
 
 
-def objective(model, batch, progress, tokenizer, args, gen):
-    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    inputs, chosen = bert_masks(batch, tokenizer, args, gen)
+def objective(model, batch, ctx):
+    """Loss terms (logits, targets, target components, target domains) of `masks(batch, ctx)`'s term; the loss is the mean over the terms of each term's mean cross-entropy
+    (docs/method.md, "The objective contract")."""
+    ((_, inputs, _, chosen),) = masks(batch, ctx)
     device = next(model.parameters()).device
+    to = dict(device=device, non_blocking=True)
     hidden = model(
-        inputs.to(device, non_blocking=True),
-        batch["components"].to(device, non_blocking=True),
-        batch["valid"].to(device, non_blocking=True),
-        causal=ATTENTION == "causal",
+        inputs.to(**to), batch["components"].to(**to), batch["valid"].to(**to), causal=ATTENTION == "causal"
     )  # (B, T, D)
-    domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(chosen)
-    chosen_d = chosen.to(device, non_blocking=True)
+    domain = (batch["tokens"][:, :1] - ctx.tokenizer.num_bins - 1).expand_as(chosen)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    return [
-        (
-            head(hidden[chosen_d]),
-            batch["tokens"][chosen].to(device, non_blocking=True),
-            batch["components"][chosen],
-            domain[chosen],
-        )
-    ]
+    return [(head(hidden[chosen.to(**to)]), batch["tokens"][chosen].to(**to), batch["components"][chosen], domain[chosen])]
 
 
 # ---------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Context:
+    """What `masks(batch, ctx)` and `objective(model, batch, ctx)` read besides the batch: the share of training done (1.0 in
+    validation, whose windows and masks are drawn once and reused), the tokenizer, the script's Args and the generator every
+    random mask draws from (docs/method.md, "The objective contract")."""
+
+    progress: float
+    tokenizer: common.Tokenizer
+    args: Args
+    gen: torch.Generator
 
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
@@ -311,7 +315,7 @@ if __name__ == "__main__":
         loss = correct = count = base = 0.0
         with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
             for batch in val_batches:
-                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                for logits, targets, comps, doms in objective(raw_model, batch, Context(1.0, tokenizer, args, g)):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
                     base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
@@ -370,7 +374,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [
-                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                    t for t in objective(model, batch, Context(step / total_steps, tokenizer, args, gen)) if len(t[1])
                 ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)

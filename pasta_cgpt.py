@@ -156,31 +156,44 @@ def marginal_log_probs(data, tokenizer):
 # ---------------------------------------------------------------------------------------------- objective
 
 
-def objective(model, batch, progress, tokenizer, args, gen):
-    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
+def masks(batch, ctx):
+    """[(term, inputs, masked, predicted)]: one term; nothing is masked, and every state and action token is predicted from the
+    tokens before it (the causal attention hides the rest). Nothing is drawn, so `ctx` is not read."""
+    kinds = batch["kinds"]
+    predicted = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)
+    return [("next token", batch["tokens"], torch.zeros_like(predicted), predicted)]
+
+
+def objective(model, batch, ctx):
+    """Loss terms (logits, targets, target components, target domains) of `masks(batch, ctx)`'s term: the output at position t
+    predicts token t + 1; the loss is the mean over the terms of each term's mean cross-entropy
+    (docs/method.md, "The objective contract")."""
+    ((_, inputs, _, predicted),) = masks(batch, ctx)
     device = next(model.parameters()).device
+    to = dict(device=device, non_blocking=True)
     hidden = model(
-        batch["tokens"].to(device, non_blocking=True),
-        batch["components"].to(device, non_blocking=True),
-        batch["valid"].to(device, non_blocking=True),
-        causal=ATTENTION == "causal",
+        inputs.to(**to), batch["components"].to(**to), batch["valid"].to(**to), causal=ATTENTION == "causal"
     )  # (B, T, D)
-    # the output at position t predicts token t + 1; only state and action tokens are targets
-    kinds = batch["kinds"][:, 1:]
-    is_target = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # (B, T - 1)
-    domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(is_target)
+    is_target = predicted[:, 1:]  # (B, T - 1): token t + 1, read at position t
+    domain = (batch["tokens"][:, :1] - ctx.tokenizer.num_bins - 1).expand_as(is_target)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    return [
-        (
-            head(hidden[:, :-1][is_target.to(device, non_blocking=True)]),
-            batch["tokens"][:, 1:][is_target].to(device, non_blocking=True),
-            batch["components"][:, 1:][is_target],
-            domain[is_target],
-        )
-    ]
+    targets = batch["tokens"][:, 1:][is_target].to(**to)
+    return [(head(hidden[:, :-1][is_target.to(**to)]), targets, batch["components"][:, 1:][is_target], domain[is_target])]
 
 
 # ---------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Context:
+    """What `masks(batch, ctx)` and `objective(model, batch, ctx)` read besides the batch: the share of training done (1.0 in
+    validation, whose windows and masks are drawn once and reused), the tokenizer, the script's Args and the generator every
+    random mask draws from (docs/method.md, "The objective contract")."""
+
+    progress: float
+    tokenizer: common.Tokenizer
+    args: Args
+    gen: torch.Generator
 
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
@@ -294,7 +307,7 @@ if __name__ == "__main__":
         loss = correct = count = base = 0.0
         with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
             for batch in val_batches:
-                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                for logits, targets, comps, doms in objective(raw_model, batch, Context(1.0, tokenizer, args, g)):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
                     base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
@@ -353,7 +366,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [
-                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                    t for t in objective(model, batch, Context(step / total_steps, tokenizer, args, gen)) if len(t[1])
                 ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)

@@ -168,54 +168,64 @@ def marginal_log_probs(data, tokenizer):
 # ---------------------------------------------------------------------------------------------- objective
 
 
-def mtm_masks(batch, tokenizer, args, gen):
-    """Masked positions: random components at a per-window ratio, plus MTM's autoregressive tail."""
-    tokens, kinds, length = batch["tokens"], batch["kinds"], batch["length"]
+def masks(batch, ctx):
+    """[(term, inputs, masked, predicted)]: one term; the state and action tokens are masked at random with a ratio drawn per
+    window in [0, 0.6], plus MTM's autoregressive tail: every token from a cut position to the window's end is masked, so they
+    are predicted from the past alone. MTM draws a step and then its state or its action; here the cut falls on a random
+    component of it, and the tail is at most the last action and state (the paper's rule). Predicted: every state and action
+    token (MTM's loss; `--loss masked`: the masked ones)."""
+    tokens, kinds, length, args = batch["tokens"], batch["kinds"], batch["length"], ctx.args
     B, T = tokens.shape
     candidates = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # never ENV or PAD
-    ratio = torch.rand(B, 1, generator=gen) * args.max_mask_ratio
-    masked = candidates & (torch.rand(B, T, generator=gen) < ratio)
-    domain = tokens[:, 0] - tokenizer.num_bins - 1
+    ratio = torch.rand(B, 1, generator=ctx.gen) * args.max_mask_ratio
+    masked = candidates & (torch.rand(B, T, generator=ctx.gen) < ratio)
+    domain = tokens[:, 0] - ctx.tokenizer.num_bins - 1
     K = torch.tensor([d.obs_dim for d in common.DOMAINS.values()])[domain]
     L = torch.tensor([d.act_dim for d in common.DOMAINS.values()])[domain]
     # MTM's cut: a step g steps before t, then its state or its action; a random component of it here
-    g = (torch.rand(B, generator=gen) * ((length - 2) // (K + L) + 1)).long()  # 0 .. steps in the window - 1
-    state = torch.rand(B, generator=gen) < args.state_weight
-    j = torch.rand(B, generator=gen)
+    g = (torch.rand(B, generator=ctx.gen) * ((length - 2) // (K + L) + 1)).long()  # 0 .. steps in the window - 1
+    state = torch.rand(B, generator=ctx.gen) < args.state_weight
+    j = torch.rand(B, generator=ctx.gen)
     # s_{t-g} starts at length - K - g (K + L), a_{t-g} right after it; a_t (g = 0) lies past the window: no tail
     cut = torch.where(state, length - K - g * (K + L) + (j * K).long(), length - g * (K + L) + (j * L).long())
     cut = torch.maximum(cut, torch.clamp(length - K - L, min=1))  # at most the last state + action (paper)
     masked |= candidates & (torch.arange(T) >= cut[:, None])
-    return torch.where(masked, tokenizer.mask_token, tokens), masked
+    predicted = candidates if args.loss == "all" else masked
+    return [("random + tail", torch.where(masked, ctx.tokenizer.mask_token, tokens), masked, predicted)]
 
 
-def objective(model, batch, progress, tokenizer, args, gen):
-    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    if args.loss not in ("all", "masked"):
-        raise SystemExit(f"error: unknown --loss {args.loss!r}; valid: all, masked")
-    inputs, masked = mtm_masks(batch, tokenizer, args, gen)
+def objective(model, batch, ctx):
+    """Loss terms (logits, targets, target components, target domains) of `masks(batch, ctx)`'s term (validation scores the
+    masked tokens, whatever `--loss`); the loss is the mean over the terms of each term's mean cross-entropy
+    (docs/method.md, "The objective contract")."""
+    if ctx.args.loss not in ("all", "masked"):
+        raise SystemExit(f"error: unknown --loss {ctx.args.loss!r}; valid: all, masked")
+    ((_, inputs, masked, predicted),) = masks(batch, ctx)
+    predicted = predicted if model.training else masked
     device = next(model.parameters()).device
+    to = dict(device=device, non_blocking=True)
     hidden = model(
-        inputs.to(device, non_blocking=True),
-        batch["components"].to(device, non_blocking=True),
-        batch["valid"].to(device, non_blocking=True),
-        causal=ATTENTION == "causal",
+        inputs.to(**to), batch["components"].to(**to), batch["valid"].to(**to), causal=ATTENTION == "causal"
     )  # (B, T, D)
-    domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
+    domain = (batch["tokens"][:, :1] - ctx.tokenizer.num_bins - 1).expand_as(predicted)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    if args.loss == "all" and model.training:  # MTM's loss: every state and action token (validation: the masked ones)
-        masked = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
-    return [
-        (
-            head(hidden[masked.to(device, non_blocking=True)]),
-            batch["tokens"][masked].to(device, non_blocking=True),
-            batch["components"][masked],
-            domain[masked],
-        )
-    ]
+    targets = batch["tokens"][predicted].to(**to)
+    return [(head(hidden[predicted.to(**to)]), targets, batch["components"][predicted], domain[predicted])]
 
 
 # ---------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Context:
+    """What `masks(batch, ctx)` and `objective(model, batch, ctx)` read besides the batch: the share of training done (1.0 in
+    validation, whose windows and masks are drawn once and reused), the tokenizer, the script's Args and the generator every
+    random mask draws from (docs/method.md, "The objective contract")."""
+
+    progress: float
+    tokenizer: common.Tokenizer
+    args: Args
+    gen: torch.Generator
 
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
@@ -329,7 +339,7 @@ if __name__ == "__main__":
         loss = correct = count = base = 0.0
         with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
             for batch in val_batches:
-                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                for logits, targets, comps, doms in objective(raw_model, batch, Context(1.0, tokenizer, args, g)):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
                     base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
@@ -388,7 +398,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [
-                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                    t for t in objective(model, batch, Context(step / total_steps, tokenizer, args, gen)) if len(t[1])
                 ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)

@@ -172,36 +172,39 @@ def curriculum(progress: float, groups):
 
 
 def fraction_of(selected, in_group, gen):
-    """Keep a random fraction in (0, 1] of each window's selected positions, and at least one (a random one) of
-    each step that has any: a masked step stays masked, partly. in_group: (B, T, G), position t is in step g."""
+    """A random fraction in (0, 1] of each window's `selected` (B, T) positions, and at least one of each step that has any, so
+    that a step SMART masks whole is masked here in part. in_group: (B, T, G), position t belongs to step g."""
     B, T = selected.shape
-    score = torch.rand(B, T, generator=gen)
+    score = torch.rand(B, T, generator=gen)  # one draw per position: kept where below the window's fraction
     keep = selected & (score < 1.0 - torch.rand(B, 1, generator=gen))
     per_step = in_group & selected[:, :, None]  # (B, T, G)
-    forced = score[:, :, None].masked_fill(~per_step, 2.0).argmin(1)  # (B, G): uniform among the step's selected
+    forced = score[:, :, None].masked_fill(~per_step, 2.0).argmin(1)  # (B, G): each step's selected position of lowest score
     has = per_step.any(1)
     keep[torch.arange(B)[:, None].expand_as(forced)[has], forced[has]] = True
     return keep
 
 
-def smart_masks(batch, progress, tokenizer, gen):
-    """(masked, predicted) positions of the three terms: forward dynamics, inverse dynamics, hindsight control."""
-    tokens, kinds, length = batch["tokens"], batch["kinds"], batch["length"]
+def masks(batch, ctx):
+    """[(term, inputs, masked, predicted)] of SMART's three terms on components: forward dynamics (a fraction of s_t's
+    components masked and predicted), inverse dynamics (the same of a_{t-1}, the states around it visible) and random masked
+    hindsight control (exactly k actions and k' inner states, each in part, SMART's curriculum growing k and k'; the actions
+    predicted). A step here is a group: group g, counted from the window's end, holds s_{t-g} and the action a_{t-g-1} before it."""
+    tokens, kinds, length, gen = batch["tokens"], batch["kinds"], batch["length"], ctx.gen
     B, T = tokens.shape
-    step_len = torch.tensor([s.step_len for s in common.DOMAINS.values()])[tokens[:, 0] - tokenizer.num_bins - 1]  # (B,)
+    step_len = torch.tensor([s.step_len for s in common.DOMAINS.values()])[tokens[:, 0] - ctx.tokenizer.num_bins - 1]  # (B,)
     is_state, is_action = kinds == common.KIND_STATE, kinds == common.KIND_ACTION
-    # group g, counted from the end of the window, holds s_{t-g} and the action a_{t-g-1} before it
-    group = (length[:, None] - 1 - torch.arange(T)) // step_len[:, None]  # (B, T); negative on padding
+    group = (length[:, None] - 1 - torch.arange(T)) // step_len[:, None]  # (B, T): each position's group; negative on padding
     groups = (length - 2) // step_len + 1  # steps in each window, the first possibly cut
     G = int(groups.max())
     in_group = (group[:, :, None] == torch.arange(G)) & (group >= 0)[:, :, None]  # (B, T, G)
     forward = fraction_of(is_state & (group == 0), in_group, gen)
     inverse = fraction_of(is_action & (group == 0), in_group, gen)
-    k, k_obs = curriculum(progress, groups)
+    k, k_obs = curriculum(ctx.progress, groups)
     has_action = (in_group & is_action[:, :, None]).any(1)  # (B, G): the cut oldest step or an episode's first may have none
     inner_state = (in_group & is_state[:, :, None]).any(1) & (torch.arange(G) > 0) & (torch.arange(G) < groups[:, None] - 1)
 
     def pick(n, allowed):  # exactly min(n[b], allowed steps) random steps of window b among `allowed` (B, G), as a (B, T) mask
+        # a random score per step, the steps not allowed last; ranking twice gives each step its rank: keep the n lowest
         rank = torch.rand(B, G, generator=gen).masked_fill(~allowed, 2.0).argsort(1).argsort(1)
         chosen = (rank < n[:, None]) & allowed  # (B, G)
         return torch.gather(chosen, 1, group.clamp(0, G - 1)) & (group >= 0)
@@ -209,43 +212,47 @@ def smart_masks(batch, progress, tokenizer, gen):
     # SMART masks exactly k actions and k' states (not the first or last state), under its curriculum
     hindsight_act = fraction_of(is_action & pick(k, has_action), in_group, gen)
     hindsight_obs = fraction_of(is_state & pick(k_obs, inner_state), in_group, gen)
-    return [(forward, forward), (inverse, inverse), (hindsight_act | hindsight_obs, hindsight_act)]
+    terms = [("forward dynamics", forward, forward), ("inverse dynamics", inverse, inverse)]
+    terms += [("hindsight control", hindsight_act | hindsight_obs, hindsight_act)]
+    return [(name, torch.where(m, ctx.tokenizer.mask_token, tokens), m, p) for name, m, p in terms]
 
 
-def objective(model, batch, progress, tokenizer, args, gen):
-    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    patterns = smart_masks(batch, progress, tokenizer, gen)
+def objective(model, batch, ctx):
+    """Loss terms (logits, targets, target components, target domains) of `masks(batch, ctx)`'s three terms; the loss is the mean over the terms of each term's mean cross-entropy
+    (docs/method.md, "The objective contract")."""
+    terms = masks(batch, ctx)
     B = len(batch["tokens"])
-    if args.every_term:  # SMART: every window in each term; the batch three times over, one pattern each, in one pass
-        masked = torch.cat([m for m, _ in patterns])  # (3B, T)
-        predict = [torch.cat([p if j == i else torch.zeros_like(p) for j in range(3)]) for i, (_, p) in enumerate(patterns)]
+    if ctx.args.every_term:  # SMART: every window in each term; the batch three times over, one pattern each, in one pass
+        inputs = torch.cat([x for _, x, _, _ in terms])  # (3B, T)
+        predict = [torch.cat([p if j == i else torch.zeros_like(p) for j in range(3)]) for i, (_, _, _, p) in enumerate(terms)]
         batch = {k: torch.cat([v] * 3) for k, v in batch.items()}
     else:  # each window serves one term (rows b, b+3, ... the same one), so a step costs a third
         term = torch.arange(B) % 3
-        masked = torch.stack([m for m, _ in patterns])[term, torch.arange(B)]  # (B, T): the row's own pattern
-        predict = [p & (term == i)[:, None] for i, (_, p) in enumerate(patterns)]
+        inputs = torch.stack([x for _, x, _, _ in terms])[term, torch.arange(B)]  # (B, T): the row's own pattern
+        predict = [p & (term == i)[:, None] for i, (_, _, _, p) in enumerate(terms)]
     device = next(model.parameters()).device
-    inputs = torch.where(masked, tokenizer.mask_token, batch["tokens"])
+    to = dict(device=device, non_blocking=True)
     hidden = model(
-        inputs.to(device, non_blocking=True),
-        batch["components"].to(device, non_blocking=True),
-        batch["valid"].to(device, non_blocking=True),
-        causal=ATTENTION == "causal",
+        inputs.to(**to), batch["components"].to(**to), batch["valid"].to(**to), causal=ATTENTION == "causal"
     )  # (B, T, D)
-    domain = (batch["tokens"][:, :1] - tokenizer.num_bins - 1).expand_as(masked)
+    domain = (batch["tokens"][:, :1] - ctx.tokenizer.num_bins - 1).expand_as(inputs)
     head = getattr(model, "module", model).logits  # through DistributedDataParallel
-    return [
-        (
-            head(hidden[p.to(device, non_blocking=True)]),
-            batch["tokens"][p].to(device, non_blocking=True),
-            batch["components"][p],
-            domain[p],
-        )
-        for p in predict
-    ]
+    return [(head(hidden[p.to(**to)]), batch["tokens"][p].to(**to), batch["components"][p], domain[p]) for p in predict]
 
 
 # ---------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Context:
+    """What `masks(batch, ctx)` and `objective(model, batch, ctx)` read besides the batch: the share of training done (1.0 in
+    validation, whose windows and masks are drawn once and reused), the tokenizer, the script's Args and the generator every
+    random mask draws from (docs/method.md, "The objective contract")."""
+
+    progress: float
+    tokenizer: common.Tokenizer
+    args: Args
+    gen: torch.Generator
 
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
@@ -359,7 +366,7 @@ if __name__ == "__main__":
         loss = correct = count = base = 0.0
         with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
             for batch in val_batches:
-                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                for logits, targets, comps, doms in objective(raw_model, batch, Context(1.0, tokenizer, args, g)):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
                     base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
@@ -418,7 +425,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [
-                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                    t for t in objective(model, batch, Context(step / total_steps, tokenizer, args, gen)) if len(t[1])
                 ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)

@@ -176,40 +176,51 @@ def marginal_log_probs(data, tokenizer):
 # ---------------------------------------------------------------------------------------------- objective
 
 
-def mtm_masks(batch, tokenizer, args, gen):
-    """Masked modality tokens: random ones at a per-window ratio, plus MTM's autoregressive tail."""
-    kinds, length = batch["kinds"], batch["length"]
+def masks(batch, ctx):
+    """[(term, inputs, masked, predicted)]: one term on whole tokens (`inputs` None: the model replaces each masked token by its
+    learned MASK embedding); tokens masked at random with a ratio drawn per window in [0, 0.6], plus MTM's autoregressive tail:
+    from a random step p, its state s_p (probability `state_weight`) or its action a_p on, every token to the window's end is
+    masked, so those are predicted from the past alone (MTM's own code: the tail can reach the window's start). Predicted: every
+    state and action token (MTM's loss; `--loss masked`: the masked ones)."""
+    kinds, length, args = batch["kinds"], batch["length"], ctx.args
     B, T = kinds.shape
     candidates = (kinds == common.KIND_STATE) | (kinds == common.KIND_ACTION)  # never ENV or PAD
-    ratio = torch.rand(B, 1, generator=gen) * args.max_mask_ratio
-    masked = candidates & (torch.rand(B, T, generator=gen) < ratio)
+    ratio = torch.rand(B, 1, generator=ctx.gen) * args.max_mask_ratio
+    masked = candidates & (torch.rand(B, T, generator=ctx.gen) < ratio)
     # MTM's cut: a random step p, then its state s_p (position 2p + 1) or its action a_p (2p + 2; a_t lies past the window)
-    p = (torch.rand(B, generator=gen) * (length // 2)).long()  # 0 .. steps in the window - 1
-    start = 2 * p + 1 + (torch.rand(B, generator=gen) >= args.state_weight).long()
+    p = (torch.rand(B, generator=ctx.gen) * (length // 2)).long()  # 0 .. steps in the window - 1
+    start = 2 * p + 1 + (torch.rand(B, generator=ctx.gen) >= args.state_weight).long()
     masked |= candidates & (torch.arange(T) >= start[:, None])
-    return masked
+    return [("random + tail", None, masked, candidates if args.loss == "all" else masked)]
 
 
-def objective(model, batch, progress, tokenizer, args, gen):
-    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    if args.loss not in ("all", "masked"):
-        raise SystemExit(f"error: unknown --loss {args.loss!r}; valid: all, masked")
-    masked = mtm_masks(batch, tokenizer, args, gen)
-    predicted = masked
-    if args.loss == "all" and model.training:  # MTM's loss: every state and action token (validation: the masked ones)
-        predicted = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
-    device = next(model.parameters()).device
-    on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    hidden, terms = model(
-        on_device,
-        masked.to(device, non_blocking=True),
-        causal=ATTENTION == "causal",
-        predict=[predicted.to(device, non_blocking=True)],
-    )  # hidden (B, T, D)
+def objective(model, batch, ctx):
+    """Loss terms (logits, targets, target components, target domains) of `masks(batch, ctx)`'s term (validation scores the
+    masked tokens, whatever `--loss`); the loss is the mean over the terms of each term's mean cross-entropy
+    (docs/method.md, "The objective contract")."""
+    if ctx.args.loss not in ("all", "masked"):
+        raise SystemExit(f"error: unknown --loss {ctx.args.loss!r}; valid: all, masked")
+    ((_, _, masked, predicted),) = masks(batch, ctx)
+    predicted = predicted if model.training else masked
+    to = dict(device=next(model.parameters()).device, non_blocking=True)
+    on_device = {k: v.to(**to) for k, v in batch.items()}
+    hidden, terms = model(on_device, masked.to(**to), causal=ATTENTION == "causal", predict=[predicted.to(**to)])
     return terms
 
 
 # ---------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Context:
+    """What `masks(batch, ctx)` and `objective(model, batch, ctx)` read besides the batch: the share of training done (1.0 in
+    validation, whose windows and masks are drawn once and reused), the tokenizer, the script's Args and the generator every
+    random mask draws from (docs/method.md, "The objective contract")."""
+
+    progress: float
+    tokenizer: common.Tokenizer
+    args: Args
+    gen: torch.Generator
 
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
@@ -323,7 +334,7 @@ if __name__ == "__main__":
         loss = correct = count = base = 0.0
         with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
             for batch in val_batches:
-                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                for logits, targets, comps, doms in objective(raw_model, batch, Context(1.0, tokenizer, args, g)):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
                     base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
@@ -382,7 +393,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [
-                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                    t for t in objective(model, batch, Context(step / total_steps, tokenizer, args, gen)) if len(t[1])
                 ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)

@@ -179,49 +179,61 @@ def curriculum(progress: float, groups):
     return k, torch.clamp(torch.minimum(groups // 2, k), min=1)
 
 
-def smart_masks(batch, progress, tokenizer, gen):
-    """(masked, predicted) tokens of the three terms: forward dynamics, inverse dynamics, hindsight control."""
-    kinds, length = batch["kinds"], batch["length"]
+def masks(batch, ctx):
+    """[(term, inputs, masked, predicted)] of SMART's three terms on whole tokens (`inputs` None: the model replaces each masked
+    token by its learned MASK embedding): forward dynamics (s_t), inverse dynamics (a_{t-1}, s_{t-1} and s_t visible) and random
+    masked hindsight control (exactly k actions and k' inner states, SMART's curriculum growing k and k'; the actions predicted)."""
+    kinds, length, gen = batch["kinds"], batch["length"], ctx.gen
     B, T = kinds.shape
     pos = torch.arange(T)[None]
     forward = pos == (length - 1)[:, None]  # s_t
     inverse = (pos == (length - 2)[:, None]) & (kinds == common.KIND_ACTION)  # a_{t-1}, where the window has it
-    k, k_obs = curriculum(progress, length // 2)  # length // 2 states in each window
+    k, k_obs = curriculum(ctx.progress, length // 2)  # length // 2 states in each window
 
     def pick(n, allowed):  # exactly min(n[b], allowed tokens) random tokens of window b among `allowed` (B, T)
+        # a random score per token, the tokens not allowed last; ranking twice gives each its rank: keep the n lowest
         scores = torch.rand(B, T, generator=gen).masked_fill(~allowed, 2.0)
         return (scores.argsort(1).argsort(1) < n[:, None]) & allowed
 
     # SMART masks exactly k actions and k' states (not the first or last state), under its curriculum
     hindsight_act = pick(k, kinds == common.KIND_ACTION)
     hindsight_obs = pick(k_obs, (kinds == common.KIND_STATE) & (pos > 1) & (pos < (length - 1)[:, None]))
-    return [(forward, forward), (inverse, inverse), (hindsight_act | hindsight_obs, hindsight_act)]
+    terms = [("forward dynamics", forward, forward), ("inverse dynamics", inverse, inverse)]
+    return [(name, None, m, p) for name, m, p in terms + [("hindsight control", hindsight_act | hindsight_obs, hindsight_act)]]
 
 
-def objective(model, batch, progress, tokenizer, args, gen):
-    """Loss terms as (logits, targets, target components, target domains); the loss is their summed mean CE."""
-    patterns = smart_masks(batch, progress, tokenizer, gen)
+def objective(model, batch, ctx):
+    """Loss terms (logits, targets, target components, target domains) of `masks(batch, ctx)`'s three terms; the loss is the mean over the terms of each term's mean cross-entropy
+    (docs/method.md, "The objective contract")."""
+    terms = masks(batch, ctx)
     B = len(batch["tokens"])
-    if args.every_term:  # SMART: every window in each term; the batch three times over, one pattern each, in one pass
-        masked = torch.cat([m for m, _ in patterns])  # (3B, T)
-        predict = [torch.cat([p if j == i else torch.zeros_like(p) for j in range(3)]) for i, (_, p) in enumerate(patterns)]
+    if ctx.args.every_term:  # SMART: every window in each term; the batch three times over, one pattern each, in one pass
+        masked = torch.cat([m for _, _, m, _ in terms])  # (3B, T)
+        predict = [torch.cat([p if j == i else torch.zeros_like(p) for j in range(3)]) for i, (_, _, _, p) in enumerate(terms)]
         batch = {k: torch.cat([v] * 3) for k, v in batch.items()}
     else:  # each window serves one term (rows b, b+3, ... the same one), so a step costs a third
         term = torch.arange(B) % 3
-        masked = torch.stack([m for m, _ in patterns])[term, torch.arange(B)]  # (B, T): the row's own pattern
-        predict = [p & (term == i)[:, None] for i, (_, p) in enumerate(patterns)]
-    device = next(model.parameters()).device
-    on_device = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    hidden, terms = model(
-        on_device,
-        masked.to(device, non_blocking=True),
-        causal=ATTENTION == "causal",
-        predict=[p.to(device, non_blocking=True) for p in predict],
-    )  # hidden (B, T, D)
+        masked = torch.stack([m for _, _, m, _ in terms])[term, torch.arange(B)]  # (B, T): the row's own pattern
+        predict = [p & (term == i)[:, None] for i, (_, _, _, p) in enumerate(terms)]
+    to = dict(device=next(model.parameters()).device, non_blocking=True)
+    on_device = {k: v.to(**to) for k, v in batch.items()}
+    hidden, terms = model(on_device, masked.to(**to), causal=ATTENTION == "causal", predict=[p.to(**to) for p in predict])
     return terms
 
 
 # ---------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class Context:
+    """What `masks(batch, ctx)` and `objective(model, batch, ctx)` read besides the batch: the share of training done (1.0 in
+    validation, whose windows and masks are drawn once and reused), the tokenizer, the script's Args and the generator every
+    random mask draws from (docs/method.md, "The objective contract")."""
+
+    progress: float
+    tokenizer: common.Tokenizer
+    args: Args
+    gen: torch.Generator
 
 
 def save_checkpoint(path, model, optimizer, cfg, tokenizer, data, args, step, wandb_id):
@@ -335,7 +347,7 @@ if __name__ == "__main__":
         loss = correct = count = base = 0.0
         with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
             for batch in val_batches:
-                for logits, targets, comps, doms in objective(raw_model, batch, 1.0, tokenizer, args, g):
+                for logits, targets, comps, doms in objective(raw_model, batch, Context(1.0, tokenizer, args, g)):
                     loss += F.cross_entropy(logits.float(), targets, reduction="sum").item()
                     correct += (logits.argmax(-1) == targets).sum().item()
                     base -= marginal[doms.cpu(), comps.cpu(), targets.cpu()].sum().item()
@@ -394,7 +406,7 @@ if __name__ == "__main__":
             batch = sample_batch(data, "train", local_batch, tokenizer, args, gen)
             with torch.autocast("cuda", torch.bfloat16, enabled=device.startswith("cuda")):
                 terms = [
-                    t for t in objective(model, batch, step / total_steps, tokenizer, args, gen) if len(t[1])
+                    t for t in objective(model, batch, Context(step / total_steps, tokenizer, args, gen)) if len(t[1])
                 ]  # an empty term is NaN
                 loss = sum(common.bin_cross_entropy(logits.float(), targets) for logits, targets, _, _ in terms) / len(terms)
             optimizer.zero_grad(set_to_none=True)

@@ -92,6 +92,12 @@ def test_encoders_and_heads_round_trip_every_domain():
         assert not torch.allclose(model(batch), model(changed))
 
 
+def mtm(batch, tok, args, seed):
+    ((_, inputs, masked, _),) = pasta_mtm.masks(batch, pasta_mtm.Context(0.0, tok, args, torch.Generator().manual_seed(seed)))
+    assert inputs is None  # the modality level masks whole tokens in the model
+    return masked
+
+
 def test_mtm_masks():
     batch, tok = mixed_batch(256)
     length, pos = batch["length"], torch.arange(batch["kinds"].shape[1])
@@ -99,7 +105,7 @@ def test_mtm_masks():
     steps = (length // 2).float()
     starts = []
     for seed in range(32):
-        masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(max_mask_ratio=0.0), torch.Generator().manual_seed(seed))
+        masked = mtm(batch, tok, pasta_mtm.Args(max_mask_ratio=0.0), seed)
         assert not (masked & ~candidates).any()
         # with no random masking, the mask is a suffix of the window: everything from MTM's cut on
         start = torch.where(masked.any(1), masked.float().argmax(1), length)
@@ -111,7 +117,7 @@ def test_mtm_masks():
     on_state = (start < length) & (start % 2 == 1)
     assert abs(on_state.float().mean() - 0.2) < 0.01
     assert abs((start == length - 1).float().mean() - (0.2 / steps).mean()) < 0.01  # s_t alone
-    masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(), torch.Generator().manual_seed(1))
+    masked = mtm(batch, tok, pasta_mtm.Args(), 1)
     assert masked.float().sum() > 0
 
 
@@ -119,13 +125,13 @@ def test_mtm_loss_covers_every_token_in_training():
     batch, tok = mixed_batch(16)
     model = common.ModalityTransformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32), list(common.DOMAINS))
     real = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
-    ((_, train_targets, _, _),) = pasta_mtm.objective(
-        model.train(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0)
-    )
-    ((_, val_targets, _, _),) = pasta_mtm.objective(
-        model.eval(), batch, 0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0)
-    )
-    masked = pasta_mtm.mtm_masks(batch, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
+
+    def ctx():
+        return pasta_mtm.Context(0.0, tok, pasta_mtm.Args(), torch.Generator().manual_seed(0))
+
+    ((_, train_targets, _, _),) = pasta_mtm.objective(model.train(), batch, ctx())
+    ((_, val_targets, _, _),) = pasta_mtm.objective(model.eval(), batch, ctx())
+    masked = mtm(batch, tok, pasta_mtm.Args(), 0)
 
     def components(m):
         return sum(
@@ -142,7 +148,8 @@ def test_smart_masks_and_curriculum():
     length, kinds = batch["length"], batch["kinds"]
     pos = torch.arange(kinds.shape[1])
     for progress in (0.0, 0.5, 0.999):
-        (fm, fp), (im, ip), (hm, hp) = pasta_smart.smart_masks(batch, progress, tok, torch.Generator().manual_seed(0))
+        ctx = pasta_smart.Context(progress, tok, pasta_smart.Args(), torch.Generator().manual_seed(0))
+        (_, _, fm, fp), (_, _, im, ip), (_, _, hm, hp) = pasta_smart.masks(batch, ctx)
         assert torch.equal(fm, pos == (length - 1)[:, None])  # the last state, s_t
         assert torch.equal(im, (pos == (length - 2)[:, None]) & (length >= 4)[:, None])  # a_{t-1}
         assert not (hp & (kinds != common.KIND_ACTION)).any()

@@ -37,13 +37,25 @@ def mixed_windows(n=256):
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}, common.Tokenizer()
 
 
+def cmtm(batch, tok, args, seed):
+    return pasta_cmtm.masks(batch, pasta_cmtm.Context(0.0, tok, args, torch.Generator().manual_seed(seed)))
+
+
+def csmart(batch, progress, tok, seed):
+    return pasta_csmart.masks(
+        batch, pasta_csmart.Context(progress, tok, pasta_csmart.Args(), torch.Generator().manual_seed(seed))
+    )
+
+
 # ---------------------------------------------------------------------------------------------- C-BERT
 
 
 def test_cbert_mask_statistics():
     batch, tok = mixed_windows(1024)
     args = pasta_cbert.Args()
-    inputs, chosen = pasta_cbert.bert_masks(batch, tok, args, torch.Generator().manual_seed(0))
+    ((_, inputs, masked, chosen),) = pasta_cbert.masks(
+        batch, pasta_cbert.Context(0.0, tok, args, torch.Generator().manual_seed(0))
+    )
     candidates = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
     assert not (chosen & ~candidates).any()  # ENV and PAD are never chosen
     assert (inputs[~chosen] == batch["tokens"][~chosen]).all()
@@ -54,6 +66,7 @@ def test_cbert_mask_statistics():
     random = 1 - as_mask - unchanged
     assert abs(as_mask - 0.8) < 0.01 and abs(random - 0.1) < 0.01 and abs(unchanged - 0.1) < 0.01
     assert (inputs[chosen & (inputs != tok.mask_token)] < tok.num_bins).all()  # random tokens are value tokens
+    assert torch.equal(masked, chosen & (inputs != batch["tokens"]) | masked & (inputs == batch["tokens"]))  # MASK or random
 
 
 # ----------------------------------------------------------------------------------------------- C-MTM
@@ -75,9 +88,7 @@ def test_cmtm_tail_follows_mtms_cut():
     length, pos = batch["length"], torch.arange(batch["tokens"].shape[1])
     n = []
     for seed in range(16):
-        inputs, masked = pasta_cmtm.mtm_masks(
-            batch, tok, pasta_cmtm.Args(max_mask_ratio=0.0), torch.Generator().manual_seed(seed)
-        )
+        ((_, inputs, masked, _),) = cmtm(batch, tok, pasta_cmtm.Args(max_mask_ratio=0.0), seed)
         count = masked.sum(1)
         assert torch.equal(masked, (pos >= (length - count)[:, None]) & (pos < length[:, None]))  # a suffix of real tokens
         assert (count <= torch.minimum(K + L, length - 1)).all()
@@ -89,12 +100,7 @@ def test_cmtm_tail_follows_mtms_cut():
     assert (n == (K + L)).any() and ((n > K) & (n < K + L)).any()  # cuts inside a_{t-1} too
     # with the random masking on as well, the last state is visible in about 0.8 / steps x (1 - E[ratio]) of the windows
     last = torch.stack(
-        [
-            pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(s))[1][
-                torch.arange(len(length)), length - 1
-            ]
-            for s in range(16)
-        ]
+        [cmtm(batch, tok, pasta_cmtm.Args(), s)[0][2][torch.arange(len(length)), length - 1] for s in range(16)]
     )
     assert abs((~last).float().mean() - 0.7 * (0.8 / G).float().mean()) < 0.015 and (~last).any()
 
@@ -103,25 +109,23 @@ def test_cmtm_loss_covers_every_token_in_training_and_masked_tokens_in_validatio
     batch, tok = mixed_windows(64)
     model = common.Transformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32))
     real = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
-    ((_, targets, _, _),) = pasta_cmtm.objective(
-        model.train(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0)
-    )
+
+    def ctx(**args):
+        return pasta_cmtm.Context(0.0, tok, pasta_cmtm.Args(**args), torch.Generator().manual_seed(0))
+
+    ((_, targets, _, _),) = pasta_cmtm.objective(model.train(), batch, ctx())
     assert len(targets) == real.sum()
-    ((_, targets, _, _),) = pasta_cmtm.objective(
-        model.eval(), batch, 0.0, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0)
-    )
-    _, masked = pasta_cmtm.mtm_masks(batch, tok, pasta_cmtm.Args(), torch.Generator().manual_seed(0))
+    ((_, targets, _, _),) = pasta_cmtm.objective(model.eval(), batch, ctx())
+    ((_, _, masked, _),) = cmtm(batch, tok, pasta_cmtm.Args(), 0)
     assert len(targets) == masked.sum() < real.sum()
-    ((_, targets, _, _),) = pasta_cmtm.objective(
-        model.train(), batch, 0.0, tok, pasta_cmtm.Args(loss="masked"), torch.Generator().manual_seed(0)
-    )
+    ((_, targets, _, _),) = pasta_cmtm.objective(model.train(), batch, ctx(loss="masked"))
     assert len(targets) == masked.sum()
 
 
 def test_cmtm_random_ratio_in_range():
     batch, tok = mixed_windows(2048)
     args = pasta_cmtm.Args()
-    _, masked = pasta_cmtm.mtm_masks(batch, tok, args, torch.Generator().manual_seed(1))
+    ((_, _, masked, _),) = cmtm(batch, tok, args, 1)
     candidates = (batch["kinds"] == common.KIND_STATE) | (batch["kinds"] == common.KIND_ACTION)
     assert not (masked & ~candidates).any()
     # away from the tail (the last 36 tokens), the masked share per window is the drawn ratio in [0, 0.6]
@@ -160,7 +164,7 @@ def test_csmart_masks():
     last_action = (pos >= (length - K - L)[:, None]) & (pos < (length - K)[:, None]) & (kinds == common.KIND_ACTION)
     group = (length[:, None] - 1 - pos) // (K + L)[:, None]
     for progress in (0.0, 0.5, 0.999):
-        (fm, fp), (im, ip), (hm, hp) = pasta_csmart.smart_masks(batch, progress, tok, torch.Generator().manual_seed(2))
+        (_, _, fm, fp), (_, _, im, ip), (_, _, hm, hp) = csmart(batch, progress, tok, 2)
         assert torch.equal(fm, fp) and not (fm & ~last_state).any() and (fm.sum(1) >= 1).all()
         assert not (im & ~last_action).any() and (im.sum(1) >= 1)[length > K + 1].all()
         assert not (hp & (kinds != common.KIND_ACTION)).any() and not (hm & ~((kinds == 2) | (kinds == 3))).any()
@@ -175,7 +179,7 @@ def test_csmart_masks():
             states = set(group[b][hm[b] & (kinds[b] == common.KIND_STATE)].tolist())
             assert len(states) == min(int(k_obs[b]), max(0, int(G[b]) - 2)) and not states & {0, int(G[b]) - 1}
     # the component that has to be masked is a random one, not the first: every component of s_t is masked equally often
-    (fm, _), (im, _), _ = pasta_csmart.smart_masks(batch, 0.0, tok, torch.Generator().manual_seed(4))
+    (_, _, fm, _), (_, _, im, _), _ = csmart(batch, 0.0, tok, 4)
     hopper = (batch["tokens"][:, 0] == tok.env_token("hopper")) & (length == 128)
     freq = fm[hopper][:, 128 - 11 :].float().mean(0)  # (11,): s_t^0 .. s_t^10
     assert freq.max() - freq.min() < 0.15 and 0.45 < freq.mean() < 0.65
@@ -186,12 +190,16 @@ def test_csmart_masks():
 def test_csmart_every_term_serves_each_window_three_times():
     batch, tok = mixed_windows(48)
     model = common.Transformer(common.TransformerConfig(n_layer=1, n_head=2, n_embd=32)).eval()
-    patterns = pasta_csmart.smart_masks(batch, 0.5, tok, torch.Generator().manual_seed(0))
-    every = pasta_csmart.objective(model, batch, 0.5, tok, pasta_csmart.Args(), torch.Generator().manual_seed(0))
-    assert [len(t[1]) for t in every] == [int(p.sum()) for _, p in patterns]  # all windows in all three terms
-    one = pasta_csmart.objective(model, batch, 0.5, tok, pasta_csmart.Args(every_term=False), torch.Generator().manual_seed(0))
+    patterns = csmart(batch, 0.5, tok, 0)
+    every = pasta_csmart.objective(
+        model, batch, pasta_csmart.Context(0.5, tok, pasta_csmart.Args(), torch.Generator().manual_seed(0))
+    )
+    assert [len(t[1]) for t in every] == [int(p.sum()) for _, _, _, p in patterns]  # all windows in all three terms
+    args = pasta_csmart.Args(every_term=False)
+    one = pasta_csmart.objective(model, batch, pasta_csmart.Context(0.5, tok, args, torch.Generator().manual_seed(0)))
     term = torch.arange(48) % 3
-    assert [len(t[1]) for t in one] == [int(p[term == i].sum()) for i, (_, p) in enumerate(patterns)]
+    assert [len(t[1]) for t in one] == [int(p[term == i].sum()) for i, (_, _, _, p) in enumerate(patterns)]
+    assert [name for name, *_ in patterns] == ["forward dynamics", "inverse dynamics", "hindsight control"]
 
 
 # ----------------------------------------------------------------------------------------------- C-GPT
@@ -207,8 +215,8 @@ def test_cgpt_loss_at_t_ignores_later_tokens():
         batch["valid"][:, t + 1 :], torch.randint(0, 1024, (8, 128 - t - 1)), tok.pad_token
     )
     with torch.no_grad():
-        ((a, ta, _, _),) = pasta_cgpt.objective(model, batch, 0.0, tok, pasta_cgpt.Args(), None)
-        ((b, tb, _, _),) = pasta_cgpt.objective(model, changed, 0.0, tok, pasta_cgpt.Args(), None)
+        ((a, ta, _, _),) = pasta_cgpt.objective(model, batch, pasta_cgpt.Context(0.0, tok, pasta_cgpt.Args(), None))
+        ((b, tb, _, _),) = pasta_cgpt.objective(model, changed, pasta_cgpt.Context(0.0, tok, pasta_cgpt.Args(), None))
     # one prediction per output position j < T - 1 (row-major); the output at j sees tokens 0..j only
     is_target = (batch["kinds"][:, 1:] == common.KIND_STATE) | (batch["kinds"][:, 1:] == common.KIND_ACTION)
     early = torch.zeros_like(is_target)
