@@ -323,15 +323,14 @@ def cut_step_windows(tokens, episode_start, ends, domain: str, tokenizer: Tokeni
 
 @dataclass
 class TransformerConfig:
-    """Paper configuration (Table 7): 10 layers, 8 heads, width 256, context 128, 1024 bins, GELU.
+    """The transformer's shape. The defaults are the scripts' (and the demo study's) 4 layers of width 128 with 8 heads; the
+    paper's model (Table 7: 10 layers, 8 heads, width 256, context 128, 1024 bins, GELU) is `PAPER_MODEL` below. The paper
+    reports models under 7M parameters: with GPT-2's 4x-wide MLP, 10 x 256 would be 8.4M, so the MLP here is 2x wide (512
+    hidden units at width 256): 5.8M parameters in all (tested)."""
 
-    The paper reports models under 7M parameters. With GPT-2's 4x-wide MLP, 10 x 256 would be 8.4M,
-    so the MLP here is 2x wide (512 hidden units): 5.8M parameters in all (tested).
-    """
-
-    n_layer: int = 10
+    n_layer: int = 4
     n_head: int = 8
-    n_embd: int = 256
+    n_embd: int = 128
     mlp_ratio: int = 2
     context_len: int = 128
     vocab_size: int = 1024 + 1 + len(DOMAINS) + 1  # value bins, MASK, environment tokens, PAD
@@ -340,6 +339,9 @@ class TransformerConfig:
     dropout: float = 0.0
     rope_base: float = 10000.0
     modality_head_dim: int = 32  # ModalityTransformer only: features per component before the bin layer
+
+
+PAPER_MODEL = TransformerConfig(n_layer=10, n_embd=256)  # the paper's Table 7
 
 
 def rotary_tables(T: int, n_head: int, head_dim: int, base: float, device):

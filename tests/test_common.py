@@ -183,7 +183,7 @@ def test_full_windows_are_truncated_at_the_start():
 
 
 def test_paper_configuration_under_7m_parameters():
-    cfg = TransformerConfig()
+    cfg = common.PAPER_MODEL
     assert (cfg.n_layer, cfg.n_head, cfg.n_embd, cfg.context_len, cfg.num_bins) == (10, 8, 256, 128, 1024)
     n = Transformer(cfg).num_parameters()
     assert 5e6 < n < 7e6, n

@@ -168,7 +168,7 @@ def test_smart_masks_and_curriculum():
 
 
 def test_paper_configuration_is_under_7m_parameters_at_both_levels():
-    cfg = common.TransformerConfig()  # 10 layers, 8 heads, width 256, context 128
+    cfg = common.PAPER_MODEL  # 10 layers, 8 heads, width 256, context 128
     assert common.Transformer(cfg).num_parameters() < 7_000_000
     modality = common.ModalityTransformer(cfg, list(common.DOMAINS))
     assert modality.num_parameters() < 7_000_000 and modality.core.head is None  # no unused 1024-way head
