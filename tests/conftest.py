@@ -40,7 +40,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # (started together, both compiled it: 2 x 30 s).
 SLOWEST_FIRST = (
     "test_downstream_resume.py test_collect_sac.py test_downstream_bc.py test_pretrain.py test_study.py "
-    "test_downstream.py test_variant.py test_zeroshot.py test_report.py test_report_checks.py test_modality.py test_export_minari.py "
+    "test_downstream.py test_notebook.py test_variant.py test_zeroshot.py test_report.py test_report_checks.py test_modality.py test_export_minari.py "
     "test_masks.py test_common.py test_forkserver.py"
 ).split()
 
