@@ -1,6 +1,6 @@
 """The study's own checks from its runs, beside the paper's report (report.py): the pre-training budget curve, the downstream
 budget check, the fine-tuning recipes, the raw MLP's depth per domain, the MLP at the transformers' budget, the sensor protocols,
-open loop against closed loop, the per-sensor heatmap and the bin embeddings; also the README's animation and the dataset report.
+open loop against closed loop, the per-sensor heatmap and the bin embeddings; also the policies' animation (docs/results.md) and the dataset report.
 
 Each kind of run comes in its own folders, as study.py's plan names them (`--curve-dirs`, `--budget-dirs`, ...): the plan knows
 which of its steps a run was recognised in, by what the run recorded; this file reads no run's name. `--run-dirs` are the paper's
