@@ -422,4 +422,5 @@ if __name__ == "__main__":
         wandb.finish()
         print(f"done: {ckpt_path}")
     if ddp:
+        torch.distributed.barrier()  # every rank leaves together, after rank 0 has written its last checkpoint
         torch.distributed.destroy_process_group()
