@@ -7,8 +7,9 @@ steps t of an episode, the model predicts without any training:
     FP  (tau_{t-1}, s_t, a_t)      -> s_{t+1}
     IP  (tau_{t-1}, s_t, s_{t+1})  -> a_t
 
-each as component prediction (one target component hidden at a time, the rest visible) and modality
-prediction (the whole target hidden). Errors are MSE in the original units (decoded bin centres against
+each in two forms of prediction (not to be confused with the two tokenisation levels; every checkpoint, either level,
+is scored in both): the component form (one target component hidden at a time, the rest of the target visible) and the
+modality form (the whole target hidden at once, the paper's Figure 2b). Errors are MSE in the original units (decoded bin centres against
 the true values), MSE in mu-law space and bin accuracy, with 95% bootstrap intervals over samples, next
 to two references: predicting the training-split mean of the target, and copying the previous step.
 
@@ -28,7 +29,7 @@ import tyro
 import common
 
 TASKS = ("AP", "FP", "IP")
-FORMS = ("component", "modality")
+FORMS = ("component", "modality")  # forms of prediction (one target component hidden, or all of it), not tokenisation levels
 
 
 @dataclass
