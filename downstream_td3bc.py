@@ -74,7 +74,8 @@ class Args:
     mlp_layers: int = 3
     """hidden layers of the raw-observation MLP baseline (paper: at least 3 of 256, tuned per domain)"""
     past_actions: str = "keep"
-    """keep (the paper's windows hold the past actions) or mask (every past action MASK, in training and rollouts)"""
+    """keep (the paper's windows hold the past actions) or mask (every past action MASK, in training and rollouts); MASK: the
+    mask token, or at the modality level the model's mask embedding"""
     num_eval_envs: int = 16
     """rollouts per seed and evaluation setting (paper: 256)"""
     episode_length: int = 1000
@@ -276,7 +277,7 @@ class Policy(nn.Module):
         if features is not None:
             return features
         if isinstance(self.encoder, common.ModalityTransformer):
-            return self.encoder(window, query=window["length"] - 1)
+            return self.encoder(window, masked=window.get("masked"), query=window["length"] - 1)
         w = window
         return self.encoder(w["tokens"], w["components"], w["valid"], causal=self.causal, query=w["length"] - 1)
 
@@ -325,9 +326,12 @@ if __name__ == "__main__":
         if args.domain not in ckpt["domains"]:
             raise SystemExit(f"error: {args.domain} is not in the checkpoint, trained on {', '.join(ckpt['domains'])}")
     modality = ckpt is not None and ckpt["tokenization"] == "modality"
-    if (args.sensor_value == "mask" or args.past_actions != "keep") and (modality or ckpt is None):
-        option = "--sensor-value mask" if args.sensor_value == "mask" else f"--past-actions {args.past_actions}"
-        raise SystemExit(f"error: {option} needs a component-level checkpoint (MASK stands for one component's token)")
+    if args.sensor_value == "mask" and (modality or ckpt is None):
+        raise SystemExit("error: --sensor-value mask needs a component-level checkpoint (MASK is one component's token)")
+    if args.past_actions != "keep" and ckpt is None:
+        raise SystemExit(
+            f"error: --past-actions {args.past_actions} needs a transformer policy (the MLP reads no past actions)"
+        )
     path = os.path.join(args.data_dir, f"{args.domain}.npz")
     try:
         with np.load(path) as f:
@@ -354,10 +358,14 @@ if __name__ == "__main__":
 
     def windows(tok, first, ends, drop=None):  # the same in training, held-out errors and rollouts; drop: (B,) windows to mask
         if modality:
-            return common.cut_step_windows(tok, first, ends, args.domain, tokenizer, context_steps)
-        w = common.cut_windows(tok, first, ends, args.domain, tokenizer, context_len)
+            w = common.cut_step_windows(tok, first, ends, args.domain, tokenizer, context_steps)
+        else:
+            w = common.cut_windows(tok, first, ends, args.domain, tokenizer, context_len)
         masked = (w["kinds"] == common.KIND_ACTION) & (args.past_actions == "mask" if drop is None else drop[:, None])
-        w["tokens"] = torch.where(masked, tokenizer.mask_token, w["tokens"])  # no past action is read there
+        if modality:  # each past action one MASK embedding (the model's own, as in MTM's and SMART's pre-training)
+            w["masked"] = masked
+        else:
+            w["tokens"] = torch.where(masked, tokenizer.mask_token, w["tokens"])  # no past action is read there
         return w
 
     # a probe's T(s), computed once per dataset step when the run reads more windows than there are steps

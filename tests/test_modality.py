@@ -12,7 +12,7 @@ import torch
 import common
 import pasta_mtm
 import pasta_smart
-from conftest import ROOT, run_script
+from conftest import FAST, ROOT, check_scores, run_script
 
 TINY = "--n-layer 1 --n-head 2 --n-embd 32 --batch-size 16 --eval-interval 5 --eval-batches 2".split()
 
@@ -213,6 +213,21 @@ def test_tiny_run_checkpoint_rebuilds_a_modality_model(script, synthetic_data, t
         and "--sensor-value mask needs a component-level checkpoint" in refused.stderr
         and "Traceback" not in refused.stderr
     )
+    if script == "pasta_mtm.py":  # BC on the modality-level model, past actions kept and masked (the model's mask embedding)
+        errors = {}
+        for past in ("keep", "mask"):
+            folder = tmp_path / past
+            folder.mkdir()
+            argv = ["--checkpoint", str(run_dir / "checkpoint.pt"), "--domain", "hopper", "--data-dir", str(synthetic_data)]
+            proc = run_script("downstream_bc.py", *argv, *FAST, "--past-actions", past, cwd=folder)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            (bc_dir,) = (folder / "runs").iterdir()
+            out = json.load(open(bc_dir / "scores.json"))
+            check_scores(out)
+            errors[past] = [(out["held_out_mse_own_actions"][k], c[-1][2]) for k, c in out["held_out_curves"].items()]
+        # masked, a window reads no past action: the policy's own and the dataset's give the same error; kept, they differ
+        assert all(own == pytest.approx(data, rel=1e-5) for own, data in errors["mask"])
+        assert all(own != pytest.approx(data, rel=1e-5) for own, data in errors["keep"])
 
 
 @pytest.mark.slow
