@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import tyro
 
-from report import DOMAINS, cell, estimate, groups_of, load_runs, score_matrix, select, zeroshot_errors
+from report import DOMAINS, cell, estimate, groups_of, load_runs, mean_cell, read_json, score_matrix, select, zeroshot_errors
 
 
 @dataclass
@@ -46,6 +46,9 @@ class Args:
     """the raw MLP at the transformers' budget"""
     sensor_dirs: tuple[str, ...] = ()
     """the sensor protocols' runs (saved policies evaluated with the failed sensor reading its mean, or MASK)"""
+    copycat_dirs: tuple[str, ...] = ()
+    """the copycat runs: saved policies driven with other actions in their windows (--window-actions), and BC with the past actions
+    masked or dropped out (--past-actions)"""
     datasets: str | None = None
     """instead: a folder of collect_sac.py datasets, summarised as a table and learning curves"""
     animate: tuple[str, ...] = ()
@@ -530,6 +533,90 @@ def recipe_table(recipe_rows, reps, seed):
     return "\n".join(lines) + "\n"
 
 
+PAST_ACTIONS = (
+    ("kept", "keep"),
+    ("masked", "mask"),
+    ("dropped out", "dropout"),
+)  # --past-actions, as the copycat table names it
+
+
+def copycat_tables(rows, copycat_dirs, copycat_rows, reps, seed):
+    """Markdown of the copycat checks: each saved C-BERT policy driving with its own past actions in its windows against another
+    policy's actions written there (--window-actions, standard task); then the policies fine-tuned with their past actions kept (the
+    paper's windows), masked or dropped out, beside the raw MLP and the references, per domain and pooled over those domains."""
+    diagnostic = {}  # (domain, "own" or the writer) -> {seed: standard-task score}
+    for d in copycat_dirs:
+        if (out := read_json(os.path.join(d, "scores.json"))) is None or not out.get("window_actions_scores"):
+            continue
+        writer = "mean" if out["window_actions_scores"][0]["window_actions"] == "mean" else "mlp"
+        for key, scores in (("own", out["scores"]), (writer, out["window_actions_scores"])):
+            diagnostic.setdefault((out["domain"], key), {}).update(
+                {s["seed"]: s["score"] for s in scores if s["task"] == "standard"}
+            )
+    lines = []
+    if diagnostic:
+        lines += ["", "## Copying their own past actions", ""]
+        lines += [
+            "Standard-task score [95% CI] of each saved, fully fine-tuned C-BERT policy driving the env with its own past actions in "
+            "its windows, and with another policy's actions written there as its past actions (`--window-actions`): the raw MLP's "
+            "(the saved MLP of the same seed) or the dataset's mean action; the seeds' scores in brackets.",
+            "",
+            "| Domain | own past actions | the MLP's | the dataset's mean action |",
+            "| --- | --- | --- | --- |",
+        ]
+    for domain in [d for d in DOMAINS if (d, "own") in diagnostic]:
+        cells = []
+        for seeds in [diagnostic.get((domain, key), {}) for key in ("own", "mlp", "mean")]:
+            scores = [seeds[k] for k in sorted(seeds)]
+            cells.append(cell(estimate(np.array(scores)[:, None], "mean", reps, seed) if scores else None))
+            cells[-1] += f" ({' / '.join(f'{x:.3f}' for x in scores)})" if scores else ""
+        lines.append(f"| {domain} | " + " | ".join(cells) + " |")
+    trained = [r for r in copycat_rows if not r["args"].get("load_model") and r["algorithm"] == "bc"]
+    if not (domains := [d for d in DOMAINS if select(trained, domain=d)]):
+        return "\n".join(lines) + ("\n" if lines else "")
+    lines += ["", "## Past actions kept, masked or dropped out (behaviour cloning)", ""]
+    lines += [
+        "Mean score [95% CI] per task of the fully fine-tuned policies with their windows' past actions kept (the paper's windows, "
+        "Table 1's runs), masked (every past action MASK, in training and rollouts) or dropped out (in training, a window's past actions "
+        "all MASK with probability 0.5), beside the raw MLP and the references; the held-out action MSE with the dataset's and with the "
+        "policy's own past actions. Pooled: over the domains listed.",
+        "",
+        "| Domain | Policy | Seeds | Standard | Sensor failure | Dynamics change | Held-out MSE | with its own past actions |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    bc = select(rows, algorithm="bc")
+
+    def full(source, obj, past):  # multi-domain `obj` fully fine-tuned with --past-actions `past`
+        want = (obj, "full", True, past)
+        return [
+            r
+            for r in source
+            if (*[r[k] for k in ("objective", "finetune", "multi_domain")], r["args"].get("past_actions", "keep")) == want
+        ]
+
+    policies = [
+        (f"{o} full, {mode}", full(bc if past == "keep" else trained, o, past))
+        for o in ("c-bert", "mtm")
+        for mode, past in PAST_ACTIONS
+    ]
+    policies += [("raw MLP", select(bc, method="mlp"))] + [
+        (m, select(bc, method=m)) for m in ("zero-action", "dataset-mean-action")
+    ]
+    for where in [[d] for d in domains] + ([domains] if len(domains) > 1 else []):
+        for label, group in [(label, [r for r in group if r["domain"] in where]) for label, group in policies]:
+            if not group:
+                continue
+            cells = [mean_cell(select(group, task=t), reps, seed) for t in ("standard", "sensor_failure", "dynamics_change")]
+            errors = [
+                [r[k] for r in group if r["task"] == "standard" and r[k] is not None]
+                for k in ("held_out_mse", "held_out_mse_own")
+            ]
+            cells += [f"{np.mean(e):.4f}" if e else "—" for e in errors]
+            name = where[0] if len(where) == 1 else f"pooled ({', '.join(where)})"
+            lines.append(f"| {name} | {label} | {len({r['seed'] for r in group})} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def open_loop_table(rows, reps, seed):
     """Markdown of each BC policy's closed-loop score beside its held-out action error, open loop, with the dataset's and its own past
     actions (the paper's runs)."""
@@ -859,7 +946,7 @@ if __name__ == "__main__":
             f.write(md)
         print(md + f"-> {os.path.join(args.out, 'datasets.md')}, {os.path.join(args.out, 'learning_curves.png')}")
         raise SystemExit(0)
-    kinds = ("run", "curve", "budget", "recipe", "tuning", "control", "sensor")
+    kinds = ("run", "curve", "budget", "recipe", "tuning", "control", "sensor", "copycat")
     parts = {
         k: load_runs(args.runs, dirs, protocol=False) if (dirs := getattr(args, f"{k}_dirs")) else ([], []) for k in kinds
     }
@@ -878,6 +965,7 @@ if __name__ == "__main__":
         rows, parts["control"][0], args.reps, args.seed
     )
     md += sensor_protocol_table(rows, parts["control"][0], parts["sensor"][0], args.reps, args.seed)
+    md += copycat_tables(rows, args.copycat_dirs, parts["copycat"][0], args.reps, args.seed)
     md += open_loop_table(rows, args.reps, args.seed)
     with open(os.path.join(args.out, "checks.md"), "w") as f:
         f.write(md)

@@ -78,9 +78,9 @@ class Args:
     domains: str = "all"
     """domains of the downstream tasks and single-domain pre-training, comma-separated, or all (the paper's four)"""
     detail_domains: str = "hopper"
-    """domains that get every downstream policy (C-BERT's three fine-tuning modes, every objective, no pre-training: Figures 2a, 3a, 3b)
-    and the pre-training budget curve's fine-tuning; the other domains get Table 1's: C-BERT and MTM fully fine-tuned, the raw MLP and
-    its TD3-BC, and the budget and sensor checks of those"""
+    """domains that get the pre-training budget curve's fine-tuning (the first), no pre-training's budget check and the sensor protocols
+    of every saved policy (elsewhere: SENSOR_ELSEWHERE's); the first also runs the transformers' first TD3-BC (TD3BC_MARGIN). Every
+    domain gets every downstream policy: the objectives, C-BERT's three fine-tuning modes, single-domain, no pre-training, the MLP"""
     data_dir: str = "data/demo"
     """datasets for every step"""
     runs_dir: str | None = None
@@ -91,7 +91,7 @@ class Args:
     objectives: str = "c-gpt,c-bert,c-mtm,c-smart,mtm,smart"
     """pre-training objectives to include, comma-separated (the paper's six, the default, or the OBJECTIVE of any other pasta_*.py beside
     study.py), or all (every pasta_*.py beside study.py)"""
-    tasks: str = "pretrain,pretrain-budget,zeroshot,mlp-tuning,bc,td3bc,bc-budget,sensor-protocol"
+    tasks: str = "pretrain,pretrain-budget,zeroshot,mlp-tuning,bc,td3bc,bc-budget,sensor-protocol,single-domain,copycat"
     """parts of the study to include (the report always runs last). pretrain-budget: the pre-training budget curve, C-BERT pre-trained at each of
     the scale's `curve` epochs (the last only if the two before it are not flat), each evaluated zero-shot and fully fine-tuned (BC, seed 1);
     mlp-tuning: the raw MLP at 2 and 3 hidden layers of 256, 5 seeds, the standard task (its depth per domain: `MLP_LAYERS`);
@@ -99,9 +99,12 @@ class Args:
     and at the transformers'); td3bc: TD3-BC where the scale budgets it; bc-budget: C-BERT full and no pre-training, one seed at twice the
     study's BC steps (is the study's budget flat?); sensor-protocol: the saved BC policies (C-BERT's, MTM's and the MLP's on every domain,
     every policy of the detail domains) evaluated with the failed sensor reading the dataset mean, and MASK at the component level
-    (`--load-model`; 'blocked' where the policies are not in the checkout). Not by default: recipe (the fully fine-tuned C-BERT under each fine-tuning recipe at equal
-    steps: how the study's recipe was chosen, docs/results-history.md), budget (one longer C-GPT and C-BERT pre-training each, its kept checkpoints
-    evaluated zero-shot), single-domain (C-BERT pre-trained on each downstream domain alone, fully fine-tuned: Table 2)"""
+    (`--load-model`; 'blocked' where the policies are not in the checkout); single-domain: C-BERT pre-trained on each downstream domain
+    alone at the multi-domain run's steps, fully fine-tuned (Table 2); copycat: C-BERT's saved policies driven with the raw MLP's or the
+    dataset's mean action as their past actions (`--window-actions`, the standard task), then C-BERT and MTM fine-tuned with their past
+    actions masked and C-BERT with them dropped out (COPYCAT_FIRST, COPYCAT_GAP). Not by default: recipe (the fully fine-tuned C-BERT
+    under each fine-tuning recipe at equal steps: how the study's recipe was chosen, docs/results-history.md), budget (one longer C-GPT
+    and C-BERT pre-training each, its kept checkpoints evaluated zero-shot)"""
     dry_run: bool = False
     """list the steps, whether each is done and what it needs, run nothing"""
     rerun_for_policies: bool = False
@@ -150,6 +153,15 @@ BC_STEPS = 6000
 REMOVED_OPTIONS = {"head_lr": None, "dropout": 0.0, "mlp_input": "raw", "warmup_fraction": 0.05, "num_sensors": 11}
 REMOVED_OPTIONS |= {"gravities": [0.1, 0.25, 4.0, 10.0], "head_hidden": 512, "mlp_hidden": 256, "critic_hidden": 256}
 REMOVED_OPTIONS |= {"tau": 0.005, "policy_noise": 0.2, "noise_clip": 0.5, "policy_freq": 2, "alpha": 2.5}
+# a transformer's TD3-BC runs first on the first detail domain with C-BERT; every other transformer TD3-BC step waits until that one's
+# mean standard score clears both references' (zero torques, the dataset's mean action) by TD3BC_MARGIN (expert-normalised)
+TD3BC_MARGIN = 0.2
+# the copycat task: C-BERT's saved policies driven with another policy's actions as their past actions (--window-actions); on
+# COPYCAT_FIRST C-BERT and MTM are then fine-tuned with their past actions masked, and C-BERT with them dropped out; on another
+# domain masked only once the raw MLP's actions in the windows raise a seed's standard score by COPYCAT_GAP
+COPYCAT_FIRST, COPYCAT_GAP = "walker2d", 0.1
+# outside the detail domains, the policies whose saved BC runs get the sensor protocols (the paper's Table 1 policies)
+SENSOR_ELSEWHERE = ("c-bert (all, full)", "mtm (all, full)", "mlp", "mlp at the transformers' budget")
 
 
 def flags(text: str) -> list:
@@ -175,7 +187,7 @@ BUDGETS = {
             "bc mlp tuning": MLP + flags("--seeds 5") + STANDARD,  # the MLP's budget, 5 seeds, the standard task
             "bc mlp equal budget": PAPER_RECIPE + flags("--val-samples 2048 --save-model"),  # at the transformers' budget
             "td3bc mlp": flags("--num-steps 20000 --batch-size 256 --val-interval 100 --val-samples 2048"),
-            "td3bc trained": None,  # a transformer's TD3-BC does not fit the demo's CPU budget
+            "td3bc trained": flags("--save-model"),  # the script's defaults: 6000 x 64, 3 seeds, 16 rollouts per setting
         },
         "curve": (4, 8, 16, 32),
         "curve-bc": flags("--seeds 1 --save-model"),  # "bc trained", seed 1
@@ -358,6 +370,30 @@ def downstream_step(run, cmd: list):
     if run and os.path.exists(os.path.join(run, "config.json")):
         return cmd + ["--resume", run], "partial"
     return cmd, "todo"
+
+
+def saved_policies(run, cmd: list) -> bool:
+    """Does `run` hold a saved policy (policy_seed<k>.pt) for every seed `cmd` runs, as --load-model and --window-actions need?"""
+    first, n = int(command_args(cmd)["seed"]), int(command_args(cmd)["seeds"])
+    return bool(run) and all(os.path.exists(os.path.join(run, f"policy_seed{k}.pt")) for k in range(first, first + n))
+
+
+def standard_scores(run, key: str = "scores"):
+    """({seed: standard-task score} of a finished downstream run's `key` rows, the better reference's standard-task score)."""
+    out = json.load(open(os.path.join(run, "scores.json")))
+    scores = {s["seed"]: s["score"] for s in out[key] if s["task"] == "standard"}
+    return scores, max(r["standard/standard"]["score"] for r in out["references"].values())
+
+
+def without_resume(cmd: list) -> list:
+    return cmd[: cmd.index("--resume")] + cmd[cmd.index("--resume") + 2 :] if "--resume" in cmd else list(cmd)
+
+
+def renamed(cmd: list, prefix: str) -> list:
+    """`cmd` without its --resume, its --exp-name study-X made study-<prefix>-X: another step on the same policy's command."""
+    cmd = without_resume(cmd)
+    i = cmd.index("--exp-name") + 1
+    return [*cmd[:i], f"study-{prefix}-{cmd[i][len('study-') :]}", *cmd[i + 1 :]]
 
 
 def seeds_done(cmd: list) -> str:
@@ -581,11 +617,13 @@ def plan(args: Args):
 
     for obj in objectives:
         pretrain(obj, "all", epochs_study, f"pretrain {obj} on all", "pretrain" in tasks)
-        for d in domains if obj == "c-bert" and "single-domain" in tasks else []:
-            # single-domain pre-training gets the multi-domain model's steps
-            found = os.path.exists(os.path.join(args.data_dir, f"{d}.npz"))
-            epochs = matched_epochs(args.data_dir, d, float(epochs_study)) if found else epochs_study
-            pretrain(obj, d, epochs, f"pretrain {obj} on {d}", "pretrain" in tasks)
+    for d in domains if "c-bert" in objectives and "single-domain" in tasks else []:  # at the multi-domain model's steps
+        epochs = (
+            matched_epochs(args.data_dir, d, float(epochs_study))
+            if os.path.exists(f"{args.data_dir}/{d}.npz")
+            else epochs_study
+        )
+        pretrain("c-bert", d, epochs, f"pretrain c-bert on {d}", "pretrain" in tasks)
     curve = []  # the pre-training budget curve: C-BERT at each budget (the study's own budget is its run above), the last only if not flat before it
     if "pretrain-budget" in tasks and "c-bert" in PRETRAIN:
         curve = [e for e in budgets if str(e) != epochs_study]
@@ -633,8 +671,6 @@ def plan(args: Args):
         jobs += [("downstream_td3bc.py", obj, "all", "full", "none") for obj in ("c-bert", "mtm")] + [
             ("downstream_td3bc.py", None, None, "full", "mlp")
         ]
-        if d not in detail:  # Table 1's and Figure 2a's policies only: every objective fully fine-tuned, the raw MLP
-            jobs = [j for j in jobs if j[4] == "mlp" or (j[2] == "all" and j[3] == "full" and j[4] == "none")]
         for name, obj, dom, ft, baseline in jobs:
             task = name[len("downstream_") : -3]
             budget = b["downstream"][
@@ -658,95 +694,44 @@ def plan(args: Args):
             step_name = f"{name[:-3]} {d}: {baseline if baseline != 'none' else obj + ' (' + dom + ', ' + ft + ')'}"
             if checked and step_name != f"downstream_bc {d}: c-bert (all, full)":
                 wait.add(step_name)
-            downstream(
-                step_name,
-                name,
-                d,
-                f"study-{task}-{policy}",
-                ft,
-                baseline,
-                budget,
-                key,
-                [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"],
-            )
-        for layers in (
-            MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ()
-        ):  # the MLP's depth, chosen per domain
-            downstream(
+            needs = [] if baseline == "mlp" else [f"pretrain {obj} on {dom}"]
+            downstream(step_name, name, d, f"study-{task}-{policy}", ft, baseline, budget, key, needs)
+        # the MLP's depth, chosen per domain
+        for layers in MLP_TUNING if "mlp-tuning" in tasks and b["downstream"].get("bc mlp tuning") else ():
+            name, budget = (
                 f"downstream_bc {d}: mlp tuning {layers} x 256",
-                "downstream_bc.py",
-                d,
-                f"study-bc-mlp-tuning-{layers}x256",
-                "full",
-                "mlp",
                 [*b["downstream"]["bc mlp tuning"], "--mlp-layers", str(layers)],
-                None,
-                [],
             )
-        if "bc" in tasks and b["downstream"].get(
-            "bc mlp equal budget"
-        ):  # the MLP at the transformers' samples: how much of its lead is its budget
-            equal = (
-                doubled(b["downstream"]["bc mlp equal budget"], b["bc-budget"])
-                if double
-                else b["downstream"]["bc mlp equal budget"]
+            downstream(name, "downstream_bc.py", d, f"study-bc-mlp-tuning-{layers}x256", "full", "mlp", budget, None, [])
+        if "bc" in tasks and (equal := b["downstream"].get("bc mlp equal budget")):  # the MLP at the transformers' samples
+            equal = (doubled(equal, b["bc-budget"]) if double else equal) + (
+                ["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []
             )
-            downstream(
-                f"downstream_bc {d}: mlp at the transformers' budget",
-                "downstream_bc.py",
-                d,
-                "study-bc-mlp-equal-budget",
-                "full",
-                "mlp",
-                equal + (["--mlp-layers", str(MLP_LAYERS[d])] if d in MLP_LAYERS else []),
-                None,
-                [],
-            )
-            wait.add(f"downstream_bc {d}: mlp at the transformers' budget")
-        for epochs in (
-            curve if d == args.detail_domains.split(",")[0] else ()
-        ):  # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
-            downstream(
+            name = f"downstream_bc {d}: mlp at the transformers' budget"  # how much of its lead is its budget
+            downstream(name, "downstream_bc.py", d, "study-bc-mlp-equal-budget", "full", "mlp", equal, None, [])
+            wait.add(name)
+        # the curve's fine-tuning: C-BERT full, seed 1 (the study's budget: its C-BERT full run's seed 1)
+        for epochs in curve if d == args.detail_domains.split(",")[0] else ():
+            name, exp, key = (
                 f"downstream_bc {d} budget {epochs} epochs: c-bert (all, full)",
-                "downstream_bc.py",
-                d,
                 f"study-pretrain-budget-bc-{tag(epochs)}",
-                "full",
-                "none",
-                b["curve-bc"],
                 ("c-bert", "all", str(epochs)),
-                [f"pretrain c-bert budget {epochs} epochs"],
-                also=b["downstream"]["bc trained"],
+            )
+            needs = [f"pretrain c-bert budget {epochs} epochs"]
+            downstream(
+                name, "downstream_bc.py", d, exp, "full", "none", b["curve-bc"], key, needs, also=b["downstream"]["bc trained"]
             )
         key = ("c-bert", "all", epochs_study)
         if key in checkpoints and "bc-budget" in tasks:  # twice the BC steps, one seed: is the budget flat?
             for baseline in ("none", "scratch") if d in detail else ("none",):
                 exp = f"study-bc-budget-{'c-bert-' + tag(epochs_study) + '-full' if baseline == 'none' else baseline}"
-                downstream(
-                    f"downstream_bc {d} budget: {'c-bert (all, full)' if baseline == 'none' else baseline}",
-                    "downstream_bc.py",
-                    d,
-                    exp,
-                    "full",
-                    baseline,
-                    b["bc-budget"],
-                    key,
-                    ["pretrain c-bert on all"],
-                )
+                name = f"downstream_bc {d} budget: {'c-bert (all, full)' if baseline == 'none' else baseline}"
+                downstream(name, "downstream_bc.py", d, exp, "full", baseline, b["bc-budget"], key, ["pretrain c-bert on all"])
         if key in checkpoints and "recipe" in tasks and b["recipe"]:  # the fine-tuning recipes at equal steps
             flags, recipes = b["recipe"]
             for recipe, extra in recipes.items():
-                downstream(
-                    f"downstream_bc {d} recipe: {recipe}",
-                    "downstream_bc.py",
-                    d,
-                    f"study-recipe-{recipe}",
-                    "full",
-                    "none",
-                    [*flags, *extra],
-                    key,
-                    ["pretrain c-bert on all"],
-                )
+                name, exp, budget = f"downstream_bc {d} recipe: {recipe}", f"study-recipe-{recipe}", [*flags, *extra]
+                downstream(name, "downstream_bc.py", d, exp, "full", "none", budget, key, ["pretrain c-bert on all"])
         verdict = [
             n
             for n in (f"downstream_bc {d} budget: c-bert (all, full)", f"downstream_bc {d}: c-bert (all, full)")
@@ -754,9 +739,8 @@ def plan(args: Args):
         ]
         if len(verdict) == 2:  # the check's verdict reads both runs: a launcher starts the steps it decides only once it is in
             steps[first:] = [st._replace(needs=[*st.needs, *verdict]) if st.name in wait else st for st in steps[first:]]
-    if (
-        "sensor-protocol" in tasks
-    ):  # the saved BC policies evaluated with a failed sensor reading its dataset mean, or MASK (component level)
+    # the saved BC policies evaluated with a failed sensor reading its dataset mean, or MASK (component level)
+    if "sensor-protocol" in tasks:
         for st in [
             st
             for st in steps
@@ -765,19 +749,11 @@ def plan(args: Args):
             and "--save-model" in st.command
             and ": " in st.name
             and " budget" not in st.name.split(":")[0]
-            and (
-                st.name.split(" ")[1].rstrip(":") in detail
-                or not any(f": {o} (" in st.name for o in PRETRAIN if o not in ("c-bert", "mtm"))
-            )
+            and (st.name.split(" ")[1].rstrip(":") in detail or st.name.split(": ", 1)[1] in SENSOR_ELSEWHERE)
         ]:
-            cmd = [c for c in st.command]
-            if "--resume" in cmd:
-                del cmd[cmd.index("--resume") : cmd.index("--resume") + 2]
+            cmd = without_resume(st.command)
             modality = any(SCRIPTS[o][1] == "modality" for o in PRETRAIN if f": {o} (" in st.name)
-            planned = command_args(cmd)
-            seeds = range(int(planned["seed"]), int(planned["seed"]) + int(planned["seeds"]))
-            # every seed's, as --load-model needs
-            policies = st.run and all(os.path.exists(os.path.join(st.run, f"policy_seed{k}.pt")) for k in seeds)
+            policies = saved_policies(st.run, cmd)  # every seed's, as --load-model needs
             values = [
                 v
                 for v in ("mean", "mask")
@@ -785,10 +761,9 @@ def plan(args: Args):
             ]
             evals = []  # (step name, command without its run, full command, state, matched run, note) per value; MASK: component-level tokens only
             for value in values:
-                exp = f"study-sensor-{value}-{cmd[cmd.index('--exp-name') + 1][len('study-') :]}"
-                base = cmd[: cmd.index("--exp-name") + 1] + [exp] + cmd[cmd.index("--exp-name") + 2 :]
+                base = renamed(cmd, f"sensor-{value}")
                 full = [*base, "--load-model", str(st.run), "--sensor-value", value, "--no-dynamics-change"]
-                run, note = match_run(runs_dir, exp, full) if st.state == "done" else (None, "")
+                run, note = match_run(runs_dir, command_args(base)["exp_name"], full) if st.state == "done" else (None, "")
                 evals.append(
                     (st.name.replace("downstream_bc ", f"sensor {value} ", 1), base, *downstream_step(run, full), run, note)
                 )
@@ -826,7 +801,56 @@ def plan(args: Args):
                         note if st.state == "done" else "",
                     )
                 )
-    kinds = {kind: [] for kind in ("run", "curve", "budget", "recipe", "tuning", "control", "sensor")}
+    first_td3bc = f"downstream_td3bc {args.detail_domains.split(',')[0]}: c-bert (all, full)"
+    gate = next((st for st in steps if st.name == first_td3bc), None)
+    for i, st in enumerate(steps if gate else []):  # a transformer's TD3-BC: the gate's first, the others once it learns
+        if st.name.startswith("downstream_td3bc ") and not st.name.endswith(": mlp") and st is not gate and st.state != "done":
+            if gate.state != "done":
+                steps[i] = st._replace(needs=[*st.needs, gate.name], note=f"waits for {gate.name!r} to clear the references")
+                continue
+            scores, reference = standard_scores(gate.run)
+            if (mean := np.mean(list(scores.values()))) < reference + TD3BC_MARGIN:
+                why = f"{gate.name!r} scores {mean:.3f} on the standard task, the better reference {reference:.3f}"
+                steps[i] = st._replace(state="blocked", note=f"not run: {why}, closer than TD3BC_MARGIN; find out why first")
+    named = {st.name: st for st in steps}
+    for d in (
+        domains if "copycat" in tasks else []
+    ):  # closed-loop feedback through the windows' past actions, then two remedies
+        st, mlp = named.get(f"downstream_bc {d}: c-bert (all, full)"), named.get(f"downstream_bc {d}: mlp")
+        if st is None or mlp is None or "--save-model" not in st.command:
+            continue
+        gap = None  # by how much the MLP's actions in the windows raise a seed's standard score, at most
+        for writer, source in (("mlp", mlp), ("mean", None)):
+            base, needs = renamed(st.command, f"copycat-{writer}") + STANDARD, [st.name] + ([source.name] if source else [])
+            full = [*base, "--load-model", str(st.run), "--window-actions", str(source.run) if source else "mean"]
+            if all(s.state == "done" and saved_policies(s.run, st.command) for s in (st, source) if s):
+                run, note = match_run(runs_dir, command_args(full)["exp_name"], full)
+                cmd, state = downstream_step(run, full)
+            else:
+                run, note, cmd, state = None, f"needs {' and '.join(map(repr, needs))} done with saved policies", base, "todo"
+            steps.append(Step(f"copycat {writer} {d}: c-bert (all, full)", cmd, state, needs, "downstream", run, note))
+            if source and state == "done":
+                own, window = standard_scores(run)[0], standard_scores(run, "window_actions_scores")[0]
+                gap = max(window[k] - own[k] for k in own)
+        for mode, obj in [("mask", "c-bert"), ("mask", "mtm")] + [("dropout", "c-bert")] * (d == COPYCAT_FIRST):
+            if (src := named.get(f"downstream_bc {d}: {obj} (all, full)")) is None:
+                continue
+            plain = [*renamed(src.command, f"past-actions-{mode}"), "--past-actions", mode]
+            run, note = match_run(runs_dir, command_args(plain)["exp_name"], plain)
+            cmd, state = downstream_step(run, plain)
+            needs = src.needs + ([] if d == COPYCAT_FIRST else [f"copycat mlp {d}: c-bert (all, full)"])
+            if d != COPYCAT_FIRST and state != "done":
+                note = (
+                    f"runs where the MLP's past actions raise a seed's standard score by COPYCAT_GAP ({COPYCAT_GAP}) or more"
+                )
+                if gap is not None and gap < COPYCAT_GAP:
+                    state, note = (
+                        "blocked",
+                        f"not needed: the MLP's past actions raise a seed's standard score by {gap:.3f} at most",
+                    )
+            name = f"downstream_bc {d} past-actions {mode}: {obj} (all, full)"
+            steps.append(Step(name, cmd, state, needs, "downstream", run, note))
+    kinds = {kind: [] for kind in ("run", "curve", "budget", "recipe", "tuning", "control", "sensor", "copycat")}
     for st in steps:
         if st.state == "done" and st.run:
             kinds[check_kind(st.name)].append(st.run)
@@ -843,11 +867,12 @@ def plan(args: Args):
 def check_kind(name: str) -> str:
     """Which part of the report a step's run feeds, by the plan's own names for its steps: 'run' (the paper's tables and figures,
     report.py) or one of report_checks.py's (the pre-training budget curve, the downstream budget check, the recipes, the MLP's
-    tuning, the MLP at the transformers' budget, the sensor protocols)."""
+    tuning, the MLP at the transformers' budget, the sensor protocols, the copycat diagnostic and its remedies)."""
     head = name.split(":")[0]
     if " budget " in name and head.endswith(" epochs"):
         return "curve"
     checks = {"sensor": name.startswith("sensor "), "budget": head.endswith(" budget"), "recipe": " recipe" in head}
+    checks |= {"copycat": name.startswith("copycat ") or " past-actions " in head}
     checks |= {"tuning": ": mlp tuning " in name, "control": name.endswith("mlp at the transformers' budget")}
     return next((kind for kind, yes in checks.items() if yes), "run")
 
@@ -935,6 +960,7 @@ if __name__ == "__main__":
         "recipe",
         "budget",
         "single-domain",
+        "copycat",
     )
     if unknown := [t for t in args.tasks.split(",") if t not in valid]:
         raise SystemExit(f"error: unknown task {unknown[0]!r}; valid: {', '.join(valid)}")

@@ -407,3 +407,70 @@ def test_sensor_protocols_keep_each_policy_and_budget_apart(tmp_path):
         and lines["c-bert full, 6000 x 64"][1] == "—"
         and lines["c-bert full, 6000 x 64"][2] != "—"
     )
+
+
+def test_copycat_tables_set_each_policy_beside_its_past_actions_diagnostic_and_remedies(tmp_path):
+    """The diagnostic's scores (own past actions, the MLP's, the dataset mean) per domain; then past actions kept (Table 1's run), masked
+    or dropped out, per domain and pooled, the --load-model runs left out of the second table."""
+    rng = np.random.default_rng(7)
+    for domain in ("hopper", "walker2d"):
+        references = {r: {"standard/standard": {"score": 0.05}} for r in ("zero_action", "dataset_mean_action")}
+        extra = {"args": {"past_actions": "keep"}, "references": references}
+        write_run(tmp_path, f"{domain}-bert", "bc", domain, scores=sensor_scores(rng), extra=extra)
+        write_run(tmp_path, f"{domain}-mlp", "bc", domain, baseline="mlp", scores=sensor_scores(rng, seeds=range(1, 21)))
+        write_run(
+            tmp_path, f"{domain}-bert-mask", "bc", domain, scores=sensor_scores(rng), extra={"args": {"past_actions": "mask"}}
+        )
+        record = json.load(open(tmp_path / f"{domain}-bert-mask" / "scores.json"))
+        record["scores"] = [r | {"held_out_mse": 0.05, "held_out_mse_own_actions": 0.05} for r in record["scores"]]
+        json.dump(record, open(tmp_path / f"{domain}-bert-mask" / "scores.json", "w"))
+    mask = {"args": {"past_actions": "mask"}}
+    write_run(tmp_path, "walker2d-mtm-mask", "bc", "walker2d", objective="mtm", scores=sensor_scores(rng), extra=mask)
+    own, written = [0.2, 0.3, 0.4], {str(tmp_path / "walker2d-mlp"): [0.8, 0.9, 0.7], "mean": [0.1, 0.1, 0.2]}
+    for name, (writer, scores) in zip(
+        ("diag-mlp", "diag-mean"), written.items()
+    ):  # the saved C-BERT again, other past actions
+        rows = [
+            {"task": "standard", "variant": "standard", "seed": k, "score": x, "window_actions": writer}
+            for k, x in enumerate(scores, 1)
+        ]
+        extra = {"args": {"load_model": str(tmp_path / "walker2d-bert")}, "window_actions_scores": rows}
+        write_run(
+            tmp_path,
+            name,
+            "bc",
+            "walker2d",
+            scores={("standard", "standard", k): x for k, x in enumerate(own, 1)},
+            extra=extra,
+        )
+    copycat = [tmp_path / n for n in ("diag-mlp", "diag-mean", "hopper-bert-mask", "walker2d-bert-mask", "walker2d-mtm-mask")]
+    paper = report.load_runs(str(tmp_path), [tmp_path / f"{d}-{p}" for d in ("hopper", "walker2d") for p in ("bert", "mlp")])[
+        0
+    ]
+    trained = report.load_runs(str(tmp_path), copycat, protocol=False)[0]
+    md = checks.copycat_tables(paper, [str(c) for c in copycat], trained, 200, 0)
+
+    def cell(xs):
+        return report.cell(report.estimate(np.array(xs)[:, None], "mean", 200, 0)) + f" ({' / '.join(f'{x:.3f}' for x in xs)})"
+
+    diagnostic = [line for line in section(md, "Copying their own past actions") if line.startswith("| walker2d")]
+    assert diagnostic == [f"| walker2d | {cell(own)} | {' | '.join(cell(x) for x in written.values())} |"]
+    table = {
+        tuple(c.strip() for c in line.split("|")[1:3]): line.split("|")
+        for line in section(md, "Past actions kept")
+        if line[:2] == "| "
+    }
+    for where in ("hopper", "walker2d", "pooled (hopper, walker2d)"):
+        assert {(where, p) for p in ("c-bert full, kept", "c-bert full, masked", "raw MLP", "zero-action")} <= set(table)
+    assert ("walker2d", "mtm full, masked") in table and ("hopper", "mtm full, masked") not in table
+    assert ("walker2d", "c-bert full, dropped out") not in table  # not run
+    # seeds: Table 1's run alone (the diagnostic's runs are not rows here), the MLP's 20
+    assert table[("walker2d", "c-bert full, kept")][3].strip() == "3" and table[("walker2d", "raw MLP")][3].strip() == "20"
+    masked = table[("walker2d", "c-bert full, masked")]
+    assert masked[7].strip() == masked[8].strip() == "0.0500"  # held-out error, the dataset's and its own past actions
+    pooled = [
+        r
+        for r in trained
+        if r["task"] == "standard" and r["args"].get("past_actions") == "mask" and r["objective"] == "c-bert"
+    ]
+    assert table[("pooled (hopper, walker2d)", "c-bert full, masked")][4].strip() == report.mean_cell(pooled, 200, 0)

@@ -53,17 +53,21 @@ def test_dry_run_lists_and_skips(tmp_path):
     steps = study.plan(args)
     names = [st.name for st in steps]
     # every task: 6 multi-domain objectives + 1 single-domain C-BERT and the budget curve's 4 and 8 epochs (16, the largest the curve runs
-    # until 8 and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 12 downstream runs (the demo scale runs no
-    # transformer TD3-BC), the MLP at the transformers' budget, the
+    # until 8 and 16 are measured, is the study's own; 32 waits for them), a zero-shot of each, 14 downstream runs (C-BERT's and MTM's
+    # TD3-BC among them), the MLP at the transformers' budget, the
     # curve's two BC runs, the report; the longer C-GPT and C-BERT runs (2500 steps at demo scale) and a zero-shot of each kept checkpoint;
     # the downstream budget: C-BERT full and no pre-training at twice the BC steps; the three fine-tuning recipes
-    assert len(steps) == 9 + 9 + 12 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 3 + 1 and names[-2:] == ["report", "report checks"]
+    assert len(steps) == 9 + 9 + 14 + 1 + 2 + 1 + 2 * (1 + 5) + 2 + 3 + 1 and names[-2:] == ["report", "report checks"]
     default = [st.name for st in study.plan(study.Args(runs_dir=str(runs), domains="hopper"))]
-    # the default study: the paper's six objectives pre-trained and zero-shot, the curve's two budgets pre-trained, zero-shot and fine-tuned;
-    # BC of the six fully fine-tuned, C-BERT last-layer / probe, no pre-training, the raw MLP at its budget and at the transformers'; the
-    # MLP's TD3-BC; the two budget checks; the MLP at 2 and 3 x 256; the sensor protocol (mean for the 11 saved BC policies, MASK for the 7
-    # component-level ones); the report
-    assert len(default) == 8 + 8 + 10 + 1 + 2 + 1 + 2 + 2 + 11 + 7 + 2 and "downstream_bc hopper: smart (all, full)" in default
+    # the default study: the paper's six objectives and the single-domain C-BERT pre-trained and zero-shot, the curve's two budgets
+    # pre-trained, zero-shot and fine-tuned; BC of the six fully fine-tuned, C-BERT last-layer / probe and single-domain, no pre-training,
+    # the raw MLP at its budget and at the transformers'; C-BERT's, MTM's and the MLP's TD3-BC; the two budget checks; the MLP at 2 and 3
+    # x 256; the sensor protocol (mean for the 12 saved BC policies, MASK for the 8 component-level ones); the copycat diagnostic (the
+    # MLP's and the dataset-mean action in the windows) and C-BERT and MTM with masked past actions; the report
+    assert (
+        len(default) == 9 + 9 + 11 + 1 + 2 + 3 + 2 + 2 + 12 + 8 + 2 + 2 + 2
+        and "downstream_bc hopper: smart (all, full)" in default
+    )
     assert "pretrain c-bert budget 8 epochs" in default and "pretrain c-bert budget 32 epochs" not in default
     # every step writes where the study looks
     assert all(st.command[st.command.index("--runs-dir") + 1] == str(runs) for st in steps if st.stage != "report")
@@ -211,7 +215,7 @@ def test_dry_run_lists_and_skips(tmp_path):
     assert commands(args)["zero-shot c-bert budget step 1000"][3] == str(budget_run / "checkpoint_1000.pt")
     proc = run_script("study.py", "--runs-dir", str(runs), "--domains", "hopper", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "54 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
+    assert "65 steps, 2 done already" in proc.stdout and "partial pretrain c-gpt on all\n" in proc.stdout
     assert "partial downstream_bc hopper: c-bert (all, last-layer) (1 of 3 seeds done)" in proc.stdout
     assert "stale: hopper__study-bc-mlp__mlp__1__126 was made differently (num_steps is 500 there" in proc.stdout
     assert "--run-dirs <2 run folders: the steps done>" in proc.stdout
@@ -500,8 +504,9 @@ def test_each_kind_of_policy_gets_its_downstream_budget(tmp_path):
     # one recipe for the transformers, the script's defaults; the MLP keeps the paper's
     assert "--lr-schedule" not in full and flag(full, "--lr-schedule") == "cosine" and flag(full, "--grad-clip") == "1.0"
     assert flag(mlp, "--lr-schedule") == "constant" and flag(mlp, "--grad-clip") == "0" and flag(mlp, "--adam-betas") == "0.9"
-    # not at demo scale
-    assert "downstream_td3bc hopper: mlp" in demo and "downstream_td3bc hopper: c-bert (all, full)" not in demo
+    # a transformer's TD3-BC: the script's defaults, its policies saved
+    td3bc = demo["downstream_td3bc hopper: c-bert (all, full)"]
+    assert flag(td3bc, "--num-steps") == "6000" and flag(td3bc, "--seeds") == "3" and "--save-model" in td3bc
     paper = {
         st.name: st.command for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper", scale="paper"))
     }
@@ -863,3 +868,94 @@ def test_every_domain_gets_hoppers_table1_steps(tmp_path):
             else:
                 assert st.needs == plan[kind.format("hopper")].needs  # the same multi-domain checkpoints (none for the MLP)
             assert strip(st.command) == strip(hopper), (domain, kind)
+
+
+def standard_scores_json(own, window=(), reference=0.1):
+    """A finished downstream run's scores.json: seed k's standard-task score own[k - 1] (and with other actions in its windows,
+    window[k - 1]), both references' standard-task score `reference`."""
+    rows = lambda scores: [{"task": "standard", "variant": "standard", "seed": k, "score": x} for k, x in enumerate(scores, 1)]  # noqa: E731
+    refs = {r: {"standard/standard": {"score": reference}} for r in ("zero_action", "dataset_mean_action")}
+    return json.dumps({"scores": rows(own), "window_actions_scores": rows(window), "references": refs})
+
+
+def test_a_transformers_td3bc_runs_on_hopper_first_and_elsewhere_once_it_clears_the_references(tmp_path):
+    runs = tmp_path / "runs"
+    args = study.Args(runs_dir=str(runs), domains="hopper,walker2d", tasks="pretrain,td3bc")
+    for i, obj in enumerate(("c-bert", "mtm")):
+        fake_pretrain(runs, commands(args)[f"pretrain {obj} on all"], 10, 10, stamp=100 + i)
+    gate = "downstream_td3bc hopper: c-bert (all, full)"
+    others = [
+        f"downstream_td3bc {d}: {p} (all, full)" for d, p in (("hopper", "mtm"), ("walker2d", "c-bert"), ("walker2d", "mtm"))
+    ]
+    steps = {st.name: st for st in study.plan(args)}
+    assert steps[gate].needs == ["pretrain c-bert on all"] and steps[gate].state == "todo"
+    assert all(gate in steps[n].needs and steps[n].state == "todo" for n in others)
+    assert steps["downstream_td3bc walker2d: mlp"].needs == []  # the raw MLP's TD3-BC waits for nothing
+    # hopper's C-BERT scores 0.25 against the references' 0.1: less than TD3BC_MARGIN apart, the others are not run
+    run = fake_run(
+        runs, "hopper__gate__c-bert-full__1__1", steps[gate].command, **{"scores.json": standard_scores_json([0.25] * 3)}
+    )
+    steps = {st.name: st for st in study.plan(args)}
+    assert steps[gate].state == "done" and all(steps[n].state == "blocked" and "0.250" in steps[n].note for n in others)
+    (run / "scores.json").write_text(standard_scores_json([0.1 + study.TD3BC_MARGIN + 0.05] * 3))
+    steps = {st.name: st for st in study.plan(args)}
+    assert all(steps[n].state == "todo" for n in others)
+
+
+def test_the_copycat_diagnostic_then_masked_past_actions_on_walker2d_and_where_it_shows_a_gap(tmp_path):
+    runs = tmp_path / "runs"
+    args = study.Args(runs_dir=str(runs), domains="hopper,walker2d", tasks="pretrain,bc,copycat")
+    for i, obj in enumerate(("c-bert", "mtm")):
+        fake_pretrain(runs, commands(args)[f"pretrain {obj} on all"], 10, 10, stamp=100 + i)
+    cmds, policies, done = commands(args), {f"policy_seed{k}.pt": b"x" for k in (1, 2, 3)}, {}
+    for d in ("hopper", "walker2d"):
+        for p in ("c-bert (all, full)", "mlp"):
+            folder = f"{d}__bc__{p.split()[0]}__1__{len(done)}"
+            done[d, p] = fake_run(runs, folder, cmds[f"downstream_bc {d}: {p}"], **{"scores.json": "{}"}, **policies)
+    steps = {st.name: st for st in study.plan(args)}
+    for d in (
+        "hopper",
+        "walker2d",
+    ):  # each saved C-BERT policy driven with the saved MLP's actions, or the dataset mean, in its windows
+        for writer, source in (("mlp", str(done[d, "mlp"])), ("mean", "mean")):
+            st = steps[f"copycat {writer} {d}: c-bert (all, full)"]
+            assert st.command[-4:] == ["--load-model", str(done[d, "c-bert (all, full)"]), "--window-actions", source]
+            assert "--no-sensor-failure" in st.command and "--no-dynamics-change" in st.command and st.state == "todo"
+            assert (
+                flag(st.command, "--exp-name").startswith(f"study-copycat-{writer}-bc-c-bert-")
+                and study.check_kind(st.name) == "copycat"
+            )
+    # walker2d: C-BERT masked and dropped out, MTM masked, at once; hopper: masked once its diagnostic shows a gap
+    walker = steps["downstream_bc walker2d past-actions mask: c-bert (all, full)"]
+    bc = cmds["downstream_bc walker2d: c-bert (all, full)"]
+    assert walker.needs == ["pretrain c-bert on all"] and walker.command[-2:] == ["--past-actions", "mask"]
+    assert [c for c in walker.command[:-2] if not c.startswith("study-")] == [c for c in bc if not c.startswith("study-")]
+    assert steps["downstream_bc walker2d past-actions dropout: c-bert (all, full)"].command[-2:] == [
+        "--past-actions",
+        "dropout",
+    ]
+    assert steps["downstream_bc walker2d past-actions mask: mtm (all, full)"].needs == ["pretrain mtm on all"]
+    assert "downstream_bc hopper past-actions dropout: c-bert (all, full)" not in steps
+    hopper = [f"downstream_bc hopper past-actions mask: {o} (all, full)" for o in ("c-bert", "mtm")]
+    assert all("copycat mlp hopper: c-bert (all, full)" in steps[n].needs and steps[n].state == "todo" for n in hopper)
+    diagnostic = steps["copycat mlp hopper: c-bert (all, full)"].command
+    scores = {"scores.json": standard_scores_json([0.5, 0.6, 0.7], [0.55, 0.6, 0.65])}  # the MLP's actions: +0.05 at most
+    run = fake_run(runs, "hopper__diagnostic__c-bert-full__1__9", diagnostic, **scores)
+    steps = {st.name: st for st in study.plan(args)}
+    assert all(steps[n].state == "blocked" and "0.050" in steps[n].note for n in hopper)
+    (run / "scores.json").write_text(standard_scores_json([0.5, 0.6, 0.7], [0.5, 0.9, 0.7]))  # seed 2: +0.3
+    steps = {st.name: st for st in study.plan(args)}
+    assert all(steps[n].state == "todo" for n in hopper)
+    # the diagnostic feeds the report's checks, not the paper's tables
+    checks, report = steps["report checks"].command, steps["report"].command
+    assert str(run) in checks[checks.index("--copycat-dirs") :] and str(run) not in report
+
+
+def test_every_domain_gets_every_policy_and_elsewhere_table1s_sensor_protocols(tmp_path):
+    tasks = "pretrain,bc,single-domain,sensor-protocol"
+    steps = {st.name for st in study.plan(study.Args(runs_dir=str(tmp_path / "runs"), domains="hopper,ant", tasks=tasks))}
+    for policy in ("c-bert (all, probe)", "c-bert (all, last-layer)", "c-bert (ant, full)", "scratch", "c-smart (all, full)"):
+        assert f"downstream_bc ant: {policy}" in steps
+    # outside the detail domains the sensor protocols read Table 1's saved policies alone
+    assert {n.split(": ", 1)[1] for n in steps if n.startswith("sensor mean ant: ")} == set(study.SENSOR_ELSEWHERE)
+    assert "sensor mean hopper: c-bert (all, probe)" in steps and "sensor mask hopper: c-bert (hopper, full)" in steps
