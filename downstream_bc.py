@@ -28,7 +28,6 @@ from tqdm import tqdm
 import common
 
 # JAX must not take 75% of a GPU that torch shares, and its compilation cache saves the next run a minute: set before jax loads
-
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "pasta", "jax"))
 
@@ -324,9 +323,7 @@ if __name__ == "__main__":
     if args.sensor_value == "mask" and (modality or ckpt is None):
         raise SystemExit("error: --sensor-value mask needs a component-level checkpoint (MASK is one component's token)")
     if args.past_actions != "keep" and ckpt is None:
-        raise SystemExit(
-            f"error: --past-actions {args.past_actions} needs a transformer policy (the MLP reads no past actions)"
-        )
+        raise SystemExit(f"error: --past-actions {args.past_actions} needs a transformer (an MLP reads no past actions)")
     if args.window_actions != "own" and ckpt is None:
         raise SystemExit("error: --window-actions needs a transformer policy (the raw MLP reads no past actions)")
     path = os.path.join(args.data_dir, f"{args.domain}.npz")
@@ -474,7 +471,6 @@ if __name__ == "__main__":
         encoder = None
         if ckpt is not None:
             encoder = common.model_from_checkpoint(ckpt).to(device)
-
             if args.baseline == "scratch":  # the same architecture from random weights
                 with torch.random.fork_rng():
                     torch.manual_seed(seed)

@@ -28,7 +28,6 @@ from tqdm import tqdm
 import common
 
 # JAX must not take 75% of a GPU that torch shares, and its compilation cache saves the next run a minute: set before jax loads
-
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "pasta", "jax"))
 
@@ -74,8 +73,7 @@ class Args:
     mlp_layers: int = 3
     """hidden layers of the raw-observation MLP baseline (paper: at least 3 of 256, tuned per domain)"""
     past_actions: str = "keep"
-    """keep (the paper's windows hold the past actions) or mask (every past action MASK, in training and rollouts); MASK: the
-    mask token, or at the modality level the model's mask embedding"""
+    """keep (the paper's windows hold the past actions) or mask (every past action MASK, in training and rollouts)"""
     num_eval_envs: int = 16
     """rollouts per seed and evaluation setting (paper: 256)"""
     episode_length: int = 1000
@@ -329,9 +327,7 @@ if __name__ == "__main__":
     if args.sensor_value == "mask" and (modality or ckpt is None):
         raise SystemExit("error: --sensor-value mask needs a component-level checkpoint (MASK is one component's token)")
     if args.past_actions != "keep" and ckpt is None:
-        raise SystemExit(
-            f"error: --past-actions {args.past_actions} needs a transformer policy (the MLP reads no past actions)"
-        )
+        raise SystemExit(f"error: --past-actions {args.past_actions} needs a transformer (an MLP reads no past actions)")
     path = os.path.join(args.data_dir, f"{args.domain}.npz")
     try:
         with np.load(path) as f:
@@ -480,7 +476,6 @@ if __name__ == "__main__":
         encoder = None
         if ckpt is not None:
             encoder = common.model_from_checkpoint(ckpt).to(device)
-
             if args.baseline == "scratch":  # the same architecture from random weights
                 with torch.random.fork_rng():
                     torch.manual_seed(seed)
@@ -492,9 +487,8 @@ if __name__ == "__main__":
         if cache and features is None:  # the same frozen weights for every seed
             features = dataset_representations(policy, lambda ends: windows(tokens, episode_start, ends), len(obs), device)
         # ---------------------------------------------------------------------- TD3-BC
-        D = encoder.cfg.n_embd if encoder is not None else 0
-        norm = (obs_mean, obs_std) if args.critic_input == "observation" else (np.zeros(D), np.ones(D))  # T(s) as it is
-        critic = TwinCritic(spec.act_dim, *norm).to(device)
+        norm = (obs_mean, obs_std) if args.critic_input == "observation" else (np.zeros(D := encoder.cfg.n_embd), np.ones(D))
+        critic = TwinCritic(spec.act_dim, *norm).to(device)  # raw observations normalised, T(s) as it is
         critic_target, policy_target = copy.deepcopy(critic), copy.deepcopy(policy)
         actor_opt = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=args.actor_lr)
         critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)

@@ -247,7 +247,7 @@ def test_cached_representations_match_the_training_windows(tiny_checkpoint, synt
         (["--checkpoint", "CKPT", "--num-steps", "0"], "must be positive"),
         (["--baseline", "none"], "--checkpoint is needed"),
         (["--baseline", "mlp", "--sensor-value", "mask"], "--sensor-value mask needs a component-level checkpoint"),
-        (["--baseline", "mlp", "--past-actions", "mask"], "--past-actions mask needs a transformer policy"),
+        (["--baseline", "mlp", "--past-actions", "mask"], "--past-actions mask needs a transformer"),
         (["--baseline", "mlp", "--window-actions", "mean"], "--window-actions needs a transformer policy"),
         (["--checkpoint", "CKPT", "--sensor-value", "nan"], "unknown --sensor-value"),
     ],
