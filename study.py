@@ -216,8 +216,8 @@ BUDGETS = {
         ),
         "zeroshot": flags("--num-samples 8 --wandb-mode disabled"),
         "budget": (4, 2),
-        "downstream": {
-            f"{s} {p}": flags(f"--num-steps 5 --num-eval-envs 2 --seeds 2 {SMOKE}")
+        "downstream": {  # policies saved, for the sensor and copycat steps
+            f"{s} {p}": flags(f"--num-steps 5 --num-eval-envs 2 --seeds 2 --save-model {SMOKE}")
             for s in ("bc", "td3bc")
             for p in ("mlp", "probe", "trained")
         },
