@@ -643,6 +643,12 @@ def open_loop_table(rows, reps, seed):
     return "\n".join(lines) + "\n"
 
 
+def held_out_axes(ax):
+    """The axes of a held-out error curve against BC steps, both logarithmic, with its legend."""
+    ax.set_xlabel("behaviour-cloning step"), ax.set_ylabel("held-out action MSE (open loop)")
+    ax.set_xscale("log"), ax.set_yscale("log"), ax.legend(fontsize=7)
+
+
 def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), points=(), diagnostics=None):
     """The checks' figures as PNG files: the pre-training budget (kept checkpoints; the curve `points` and the bin-embedding
     `diagnostics`), the held-out BC curves, the downstream budget curves (`budget_rows`), the per-sensor heatmap and the recipes'
@@ -688,13 +694,7 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         fig, ax = plt.subplots(figsize=(6, 4))
         for i, (label, (steps, mse)) in enumerate(sorted(curves.items())):
             ax.plot(steps, mse, marker=".", label=label, color=plt.cm.tab20(i % 20))  # more lines than tab10 has colours
-        (
-            ax.set_xlabel("behaviour-cloning step"),
-            ax.set_ylabel("held-out action MSE (open loop)"),
-            ax.set_xscale("log"),
-            ax.set_yscale("log"),
-            ax.legend(fontsize=7),
-        )
+        held_out_axes(ax)
         ax.set_title("Behaviour cloning: held-out error")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_held_out_curves.png"), dpi=100), plt.close(fig)
         written.append("bc_held_out_curves.png")
@@ -716,13 +716,7 @@ def figures(rows, zeroshot, out, reps, seed, budget_rows=(), recipe_rows=(), poi
         ]
         if mlp:
             ax.axhline(np.mean(mlp), color="k", linestyle="--", lw=1, label="raw MLP at the end of its BC")
-        (
-            ax.set_xlabel("behaviour-cloning step"),
-            ax.set_ylabel("held-out action MSE (open loop)"),
-            ax.set_xscale("log"),
-            ax.set_yscale("log"),
-            ax.legend(fontsize=7),
-        )
+        held_out_axes(ax)
         ax.set_title("Downstream budget: held-out error of longer BC runs")
         fig.tight_layout(), fig.savefig(os.path.join(out, "bc_budget.png"), dpi=100), plt.close(fig)
         written.append("bc_budget.png")

@@ -10,6 +10,14 @@ import report_checks as checks
 from conftest import run_script, section, sensor_scores, write_run
 
 
+def run_both_reports(runs, tmp_path, kinds, paper_flags):
+    """report.py on the first `paper_flags` of `kinds` (the paper's runs), report_checks.py on all: as study.py runs them."""
+    for script in ("report.py", "report_checks.py"):
+        argv = ["--runs", str(runs), "--out", str(tmp_path / "out"), "--reps", "200"]
+        proc = run_script(script, *argv, *kinds[: paper_flags if script == "report.py" else None], cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+
+
 def test_dataset_report(synthetic_data, tmp_path):
     md = checks.dataset_report(str(synthetic_data), str(tmp_path))
     lines = md.splitlines()
@@ -97,18 +105,7 @@ def test_downstream_budget_runs_get_their_own_table_and_figure_and_no_other(tmp_
         extra={"held_out_curves": {"1": flat}},
     )
     kinds = ["--run-dirs", str(runs / "a"), str(runs / "b"), "--budget-dirs", str(runs / "long"), str(runs / "probe")]
-    for script in ("report.py", "report_checks.py"):  # as study.py runs them: the paper's runs, and the check's own
-        argv = [
-            "--runs",
-            str(runs),
-            "--out",
-            str(tmp_path / "out"),
-            "--reps",
-            "200",
-            *kinds[: 3 if script == "report.py" else None],
-        ]
-        proc = run_script(script, *argv, cwd=tmp_path)
-        assert proc.returncode == 0, proc.stderr[-2000:]
+    run_both_reports(runs, tmp_path, kinds, 3)
     paper, md = ((tmp_path / "out" / name).read_text() for name in ("tables.md", "checks.md"))
     il = next(line for line in section(paper, "Table 1") if line.startswith("| hopper | IL"))
     rows, _ = report.load_runs(str(runs), [runs / "a"])
@@ -190,18 +187,7 @@ def test_recipe_runs_get_their_own_table_and_figure_and_no_other(tmp_path):
         ]
         json.dump(out, open(runs / name / "scores.json", "w"))
     kinds = ["--run-dirs", str(runs / "a"), "--recipe-dirs", str(runs / "constant"), str(runs / "cosine")]
-    for script in ("report.py", "report_checks.py"):
-        argv = [
-            "--runs",
-            str(runs),
-            "--out",
-            str(tmp_path / "out"),
-            "--reps",
-            "200",
-            *kinds[: 2 if script == "report.py" else None],
-        ]
-        proc = run_script(script, *argv, cwd=tmp_path)
-        assert proc.returncode == 0, proc.stderr[-2000:]
+    run_both_reports(runs, tmp_path, kinds, 2)
     paper, md = ((tmp_path / "out" / name).read_text() for name in ("tables.md", "checks.md"))
     before = paper + md.split("## Fine-tuning recipes")[0]
     assert "9.000" not in before and "11.000" not in before  # the recipe runs' scores are in no other table
