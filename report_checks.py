@@ -544,33 +544,37 @@ def copycat_tables(rows, copycat_dirs, copycat_rows, reps, seed):
     """Markdown of the copycat checks: each saved C-BERT policy driving with its own past actions in its windows against another
     policy's actions written there (--window-actions, standard task); then the policies fine-tuned with their past actions kept (the
     paper's windows), masked or dropped out, beside the raw MLP and the references, per domain and pooled over those domains."""
-    diagnostic = {}  # (domain, "own" or the writer) -> {seed: standard-task score}
+    diagnostic = {}  # (domain, writer) -> ({seed: own score}, {seed: score with the writer's actions}), both from the same run
     for d in copycat_dirs:
         if (out := read_json(os.path.join(d, "scores.json"))) is None or not out.get("window_actions_scores"):
             continue
         writer = "mean" if out["window_actions_scores"][0]["window_actions"] == "mean" else "mlp"
-        for key, scores in (("own", out["scores"]), (writer, out["window_actions_scores"])):
-            diagnostic.setdefault((out["domain"], key), {}).update(
-                {s["seed"]: s["score"] for s in scores if s["task"] == "standard"}
-            )
+        own, written = diagnostic.setdefault((out["domain"], writer), ({}, {}))
+        for seeds, scores in ((own, out["scores"]), (written, out["window_actions_scores"])):
+            seeds.update({s["seed"]: s["score"] for s in scores if s["task"] == "standard"})
     lines = []
     if diagnostic:
         lines += ["", "## Copying their own past actions", ""]
         lines += [
             "Standard-task score [95% CI] of each saved, fully fine-tuned C-BERT policy driving the env with its own past actions in "
-            "its windows, and with another policy's actions written there as its past actions (`--window-actions`): the raw MLP's "
-            "(the saved MLP of the same seed) or the dataset's mean action; the seeds' scores in brackets.",
+            "its windows, and in the same run with another policy's actions written there as its past actions (`--window-actions`): "
+            "the raw MLP's (the saved MLP of the same seed) or the dataset's mean action; the seeds' scores in brackets. Each row's "
+            "two scores come from one run: a rollout's float results can differ between runs on different hosts.",
             "",
-            "| Domain | own past actions | the MLP's | the dataset's mean action |",
-            "| --- | --- | --- | --- |",
+            "| Domain | past actions written | own past actions | written | gain per seed (written - own) |",
+            "| --- | --- | --- | --- | --- |",
         ]
-    for domain in [d for d in DOMAINS if (d, "own") in diagnostic]:
-        cells = []
-        for seeds in [diagnostic.get((domain, key), {}) for key in ("own", "mlp", "mean")]:
-            scores = [seeds[k] for k in sorted(seeds)]
-            cells.append(cell(estimate(np.array(scores)[:, None], "mean", reps, seed) if scores else None))
-            cells[-1] += f" ({' / '.join(f'{x:.3f}' for x in scores)})" if scores else ""
-        lines.append(f"| {domain} | " + " | ".join(cells) + " |")
+    names = {"mlp": "the MLP's", "mean": "the dataset's mean action"}
+    for domain, writer in [(d, w) for d in DOMAINS for w in names if (d, w) in diagnostic]:
+        cells, per_seed = (
+            [],
+            [[diagnostic[domain, writer][i][k] for k in sorted(diagnostic[domain, writer][i])] for i in (0, 1)],
+        )
+        for scores in per_seed:
+            cells.append(cell(estimate(np.array(scores)[:, None], "mean", reps, seed)))
+            cells[-1] += f" ({' / '.join(f'{x:.3f}' for x in scores)})"
+        gains = " / ".join(f"{w - o:+.3f}" for o, w in zip(*per_seed))
+        lines.append(f"| {domain} | {names[writer]} | " + " | ".join(cells) + f" | {gains} |")
     trained = [r for r in copycat_rows if not r["args"].get("load_model") and r["algorithm"] == "bc"]
     if not (domains := [d for d in DOMAINS if select(trained, domain=d)]):
         return "\n".join(lines) + ("\n" if lines else "")

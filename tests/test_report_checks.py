@@ -412,10 +412,12 @@ def test_copycat_tables_set_each_policy_beside_its_past_actions_diagnostic_and_r
         json.dump(record, open(tmp_path / f"{domain}-bert-mask" / "scores.json", "w"))
     mask = {"args": {"past_actions": "mask"}}
     write_run(tmp_path, "walker2d-mtm-mask", "bc", "walker2d", objective="mtm", scores=sensor_scores(rng), extra=mask)
-    own, written = [0.2, 0.3, 0.4], {str(tmp_path / "walker2d-mlp"): [0.8, 0.9, 0.7], "mean": [0.1, 0.1, 0.2]}
-    for name, (writer, scores) in zip(
-        ("diag-mlp", "diag-mean"), written.items()
-    ):  # the saved C-BERT again, other past actions
+    # the saved C-BERT again, other past actions; its own scores differ between the two runs (as on two hosts)
+    owns, written = (
+        ([0.2, 0.3, 0.4], [0.25, 0.3, 0.35]),
+        {str(tmp_path / "walker2d-mlp"): [0.8, 0.9, 0.7], "mean": [0.1, 0.1, 0.2]},
+    )
+    for name, own, (writer, scores) in zip(("diag-mlp", "diag-mean"), owns, written.items()):
         rows = [
             {"task": "standard", "variant": "standard", "seed": k, "score": x, "window_actions": writer}
             for k, x in enumerate(scores, 1)
@@ -440,7 +442,10 @@ def test_copycat_tables_set_each_policy_beside_its_past_actions_diagnostic_and_r
         return report.cell(report.estimate(np.array(xs)[:, None], "mean", 200, 0)) + f" ({' / '.join(f'{x:.3f}' for x in xs)})"
 
     diagnostic = [line for line in section(md, "Copying their own past actions") if line.startswith("| walker2d")]
-    assert diagnostic == [f"| walker2d | {cell(own)} | {' | '.join(cell(x) for x in written.values())} |"]
+    assert diagnostic == [  # each writer beside the policy's own scores from the same run
+        f"| walker2d | the MLP's | {cell(owns[0])} | {cell([0.8, 0.9, 0.7])} | +0.600 / +0.600 / +0.300 |",
+        f"| walker2d | the dataset's mean action | {cell(owns[1])} | {cell([0.1, 0.1, 0.2])} | -0.150 / -0.200 / -0.150 |",
+    ]
     table = {
         tuple(c.strip() for c in line.split("|")[1:3]): line.split("|")
         for line in section(md, "Past actions kept")
