@@ -566,10 +566,8 @@ def copycat_tables(rows, copycat_dirs, copycat_rows, reps, seed):
         ]
     names = {"mlp": "the MLP's", "mean": "the dataset's mean action"}
     for domain, writer in [(d, w) for d in DOMAINS for w in names if (d, w) in diagnostic]:
-        cells, per_seed = (
-            [],
-            [[diagnostic[domain, writer][i][k] for k in sorted(diagnostic[domain, writer][i])] for i in (0, 1)],
-        )
+        per_seed = [[seeds[k] for k in sorted(seeds)] for seeds in diagnostic[domain, writer]]  # own, then written
+        cells = []
         for scores in per_seed:
             cells.append(cell(estimate(np.array(scores)[:, None], "mean", reps, seed)))
             cells[-1] += f" ({' / '.join(f'{x:.3f}' for x in scores)})"
